@@ -228,6 +228,12 @@ impl FromStr for RigPreset {
     }
 }
 
+/// Roof lidar mount (sensor frame x forward, y left, z up), above every
+/// preset's cameras, for `Scene::lidar_points`.
+pub fn base_from_lidar() -> Isometry3<f64> {
+    Isometry3::translation(1.3, 0.0, 2.05)
+}
+
 /// Square pixels, principal point at the image centre, sizes rounded after scaling.
 fn scaled_intrinsics(width: u32, height: u32, focal: f64, scale: f64) -> Intrinsics {
     let scaled_width = ((width as f64 * scale).round() as u32).max(8);

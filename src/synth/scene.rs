@@ -982,6 +982,8 @@ impl Scene {
             }
         }
 
+        let mut frontage = Vec::new();
+        let mut roadside = Vec::new();
         for side in [-1.0, 1.0] {
             Self::generate_frontage(
                 &mut rng,
@@ -989,7 +991,7 @@ impl Scene {
                 side,
                 s_lo - 40.0,
                 s_hi + 60.0,
-                &mut primitives,
+                &mut frontage,
             );
             Self::generate_street_furniture(
                 &mut rng,
@@ -997,7 +999,7 @@ impl Scene {
                 side,
                 s_lo - 20.0,
                 s_hi + 40.0,
-                &mut primitives,
+                &mut roadside,
             );
             Self::generate_parked_cars(
                 &mut rng,
@@ -1005,9 +1007,13 @@ impl Scene {
                 side,
                 s_lo - 20.0,
                 s_hi + 40.0,
-                &mut primitives,
+                &mut roadside,
             );
         }
+        // Objects placed beside one stretch of road can land on another
+        // stretch after a bend; keep only those clear of the whole road.
+        primitives.extend(keep_clear_of_road(frontage, &road, SIDEWALK_OUTER - 0.01));
+        primitives.extend(keep_clear_of_road(roadside, &road, LANE_EDGE + 0.1));
 
         let mut crosswalks = Vec::new();
         let mut s = rng.range(30.0, 90.0);
@@ -1019,23 +1025,24 @@ impl Scene {
         // Oncoming cars meet the ego at random times within the clip; one car
         // in the outer right lane unless the ego changes into that lane.
         let mut moving_cars = Vec::new();
-        let oncoming = 3 + (rng.next_u64() % 3) as usize;
-        for _ in 0..oncoming {
-            let speed = rng.range(6.0, 14.0);
-            let meet_time = rng.range(-1.0, duration_s + 2.0);
+        // One speed per oncoming lane and spaced meeting times, so cars in
+        // the same lane never drive through each other.
+        let lane_speeds = [rng.range(8.0, 14.0), rng.range(6.0, 11.0)];
+        let spacing = (duration_s / 6.0).max(1.5);
+        let mut meet_time = rng.range(-1.0, 1.0);
+        while meet_time < duration_s + 2.0 {
+            let lane = usize::from(rng.chance(0.4));
+            let speed = lane_speeds[lane];
             let meet_s = trajectory.arc_length(meet_time.max(0.0))
                 + trajectory.cruise_speed() * meet_time.min(0.0);
             moving_cars.push(MovingCar {
                 start_s: meet_s + speed * meet_time,
                 speed: -speed,
-                lateral: if rng.chance(0.6) {
-                    0.5 * LANE_WIDTH
-                } else {
-                    1.5 * LANE_WIDTH
-                },
+                lateral: (0.5 + lane as f64) * LANE_WIDTH,
                 length: rng.range(4.0, 4.9),
                 colour: *rng.pick(&CAR_COLOURS),
             });
+            meet_time += rng.range(spacing, spacing + 3.5);
         }
         if trajectory.kind() != TrajectoryKind::LaneChange {
             moving_cars.push(MovingCar {
@@ -1580,6 +1587,32 @@ fn facade_albedo(
     }
 }
 
+/// The primitives whose footprint stays at least `clearance` (horizontally)
+/// from every centreline sample.
+fn keep_clear_of_road(
+    primitives: Vec<Primitive>,
+    road: &[RoadSample],
+    clearance: f64,
+) -> Vec<Primitive> {
+    primitives
+        .into_iter()
+        .filter(|primitive| {
+            let (min, max) = primitive.shape.aabb();
+            let centre = [0.5 * (min[0] + max[0]), 0.5 * (min[1] + max[1])];
+            let reach = 0.5 * ((max[0] - min[0]).hypot(max[1] - min[1])) + clearance;
+            let mid_z = 0.5 * (min[2] + max[2]);
+            road.iter().all(|sample| {
+                let (dx, dy) = (sample.x - centre[0], sample.y - centre[1]);
+                dx * dx + dy * dy > reach * reach
+                    || primitive
+                        .shape
+                        .signed_distance(&Point3::new(sample.x, sample.y, mid_z))
+                        >= clearance
+            })
+        })
+        .collect()
+}
+
 /// Trunk plus spherical crown; `size` scales the tree.
 fn push_tree(rng: &mut Rng, x: f64, y: f64, base_z: f64, size: f64, out: &mut Vec<Primitive>) {
     let trunk_height = size * rng.range(2.4, 3.6);
@@ -1856,42 +1889,81 @@ mod tests {
         assert!(scene.road_coords(1e5, 1e5).is_none());
     }
 
+    fn assert_cameras_clear(kind: TrajectoryKind, seed: u64, speed: f64, duration: f64, step: f64) {
+        let trajectory = Trajectory::new(kind, speed, seed);
+        let scene = Scene::generate(seed, &trajectory, duration);
+        let cameras = RigPreset::Seven
+            .cameras(1.0)
+            .into_iter()
+            .chain(RigPreset::Five.cameras(1.0))
+            .chain(RigPreset::Stereo.cameras(1.0))
+            .collect::<Vec<_>>();
+        let mut t = 0.0;
+        while t <= duration {
+            let snapshot = scene.at(t);
+            let world_from_base = trajectory.world_from_base(t);
+            for camera in &cameras {
+                let position =
+                    Point3::from((world_from_base * camera.base_from_cam).translation.vector);
+                let (_, l) = scene
+                    .road_coords(position.x, position.y)
+                    .expect("on the road");
+                assert!(
+                    l.abs() < LANE_EDGE,
+                    "{kind} seed {seed} t {t} {}: l = {l}",
+                    camera.name
+                );
+                let clearance = snapshot.surface_distance(&position);
+                assert!(
+                    clearance > 0.5,
+                    "{kind} seed {seed} t {t} {}: clearance {clearance}",
+                    camera.name
+                );
+            }
+            t += step;
+        }
+    }
+
     #[test]
     fn cameras_stay_on_the_road_and_outside_objects() {
         for kind in TrajectoryKind::ALL {
             for seed in 0..3 {
-                let scene = test_scene(kind, seed);
-                let cameras = RigPreset::Seven
-                    .cameras(1.0)
-                    .into_iter()
-                    .chain(RigPreset::Five.cameras(1.0))
-                    .chain(RigPreset::Stereo.cameras(1.0))
-                    .collect::<Vec<_>>();
-                let mut t = 0.0;
-                while t <= 12.0 {
-                    let snapshot = scene.at(t);
-                    let world_from_base = scene.trajectory().world_from_base(t);
-                    for camera in &cameras {
-                        let position = Point3::from(
-                            (world_from_base * camera.base_from_cam).translation.vector,
-                        );
-                        let (_, l) = scene
-                            .road_coords(position.x, position.y)
-                            .expect("on the road");
-                        assert!(
-                            l.abs() < LANE_EDGE,
-                            "{kind} seed {seed} t {t} {}: l = {l}",
-                            camera.name
-                        );
-                        let clearance = snapshot.surface_distance(&position);
-                        assert!(
-                            clearance > 0.5,
-                            "{kind} seed {seed} t {t} {}: clearance {clearance}",
-                            camera.name
-                        );
-                    }
-                    t += 0.25;
+                assert_cameras_clear(kind, seed, 10.0, 12.0, 0.25);
+            }
+        }
+        // Long drives through many bends, fast.
+        for seed in 10..13 {
+            assert_cameras_clear(TrajectoryKind::Curve, seed, 16.0, 60.0, 0.5);
+        }
+    }
+
+    #[test]
+    fn lanes_are_free_of_static_objects() {
+        for seed in 0..6 {
+            let trajectory = Trajectory::new(TrajectoryKind::Curve, 15.0, seed);
+            let scene = Scene::generate(seed, &trajectory, 60.0);
+            let (s_lo, s_hi) = scene.s_range();
+            let mut s = s_lo;
+            while s < s_hi {
+                let (centre, heading) = trajectory.road_pose(s);
+                for step in -14..=14 {
+                    let l = step as f64 * 0.5;
+                    let point = Point3::new(
+                        centre[0] - l * heading.sin(),
+                        centre[1] + l * heading.cos(),
+                        1.0,
+                    );
+                    let distance = scene
+                        .primitives()
+                        .iter()
+                        .map(|p| p.shape.signed_distance(&point))
+                        .fold(f64::INFINITY, f64::min);
+                    assert!(
+                        distance > 0.0,
+                        "seed {seed}: object on the road at s {s}, l {l}"
+                    );
                 }
+                s += 2.0;
             }
         }
     }

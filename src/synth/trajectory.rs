@@ -193,19 +193,29 @@ impl Trajectory {
 
         let mut bends = Vec::new();
         if kind == TrajectoryKind::Curve {
+            // Each bend turns to a new target heading within +-50 degrees of
+            // the initial direction, alternating sides, so the road always
+            // advances along world x and never folds back onto itself.
             let mut s = rng.range(10.0, 25.0);
-            let mut sign = if rng.chance(0.5) { 1.0 } else { -1.0 };
+            let mut heading: f64 = 0.0;
+            let mut side = if rng.chance(0.5) { 1.0 } else { -1.0 };
             while s < s_max {
+                let target = side * rng.range(15.0, 50.0).to_radians();
+                let turn = target - heading;
                 let radius = rng.range(50.0, 120.0);
+                // A bend turns by curvature * (hold + ramp).
+                let arc = turn.abs() * radius;
+                let ramp = rng.range(15.0, 25.0).min(0.5 * arc);
                 let bend = Bend {
                     start_s: s,
-                    ramp: rng.range(15.0, 25.0),
-                    hold: rng.range(20.0, 60.0),
-                    curvature: sign / radius,
+                    ramp,
+                    hold: arc - ramp,
+                    curvature: turn.signum() / radius,
                 };
                 s += 2.0 * bend.ramp + bend.hold + rng.range(10.0, 40.0);
                 bends.push(bend);
-                sign = -sign;
+                heading = target;
+                side = -side;
             }
         }
 
@@ -481,6 +491,16 @@ mod tests {
             .map(|i| yaw_of(&curve.world_from_base(i as f64 * 0.1)).abs())
             .fold(0.0, f64::max);
         assert!(max_yaw > 0.2, "curve should turn, max yaw {max_yaw}");
+        for seed in 0..20 {
+            let curve = Trajectory::new(TrajectoryKind::Curve, 15.0, seed);
+            for i in 0..3000 {
+                let (_, heading) = curve.road_pose(i as f64);
+                assert!(
+                    heading.abs() < 50.5_f64.to_radians(),
+                    "seed {seed} s {i}: heading {heading}"
+                );
+            }
+        }
         let straight = Trajectory::new(TrajectoryKind::Straight, 10.0, 1);
         let end = straight.world_from_base(30.0);
         assert!((end.translation.x - 300.0).abs() < 1e-6);
