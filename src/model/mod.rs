@@ -1,1 +1,74 @@
-//! placeholder, filled by its issue
+//! Rig3R network in candle (paper §3.3): ViT encoder per image → metadata
+//! embedding → joint-attention decoder → DPT pointmap head and pose / rig
+//! raymap heads.
+//!
+//! Entry points: [`Rig3r`] (`new_random`, `load`, `load_dir`, `forward`,
+//! `save`), [`ModelConfig`] presets, [`Prediction::to_frames`], and
+//! [`bench_forward`]. Weight names are listed in docs/weights.md.
+//!
+//! Inference uses fused kernels that have no backward; see [`OpsMode`] for
+//! training.
+
+mod bench;
+mod config;
+mod decoder;
+mod encoder;
+mod flops;
+mod heads;
+mod init;
+mod layers;
+mod metadata;
+mod ops;
+mod rig3r;
+mod transformer;
+
+#[cfg(test)]
+mod tests;
+
+pub use bench::{bench_forward, matmul_gflops, BenchOptions, BenchReport, BenchRow};
+pub use config::ModelConfig;
+pub use flops::{flops_per_forward, FlopCount};
+pub use metadata::FrameMetadata;
+pub use ops::OpsMode;
+pub use rig3r::{
+    FramePrediction, ModelInput, ParamCount, Prediction, Rig3r, CONFIG_FILE, WEIGHTS_FILE,
+};
+
+/// Errors of the model stage.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    #[error("model config: {0}")]
+    Config(String),
+    #[error("{origin}: tensor `{name}`: {reason}")]
+    Tensor {
+        /// The weights file (or "random init").
+        origin: String,
+        name: String,
+        reason: String,
+    },
+    #[error("weights {origin}: {reason}")]
+    Weights { origin: String, reason: String },
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        #[source]
+        source: std::io::Error,
+    },
+    #[error("model input: {0}")]
+    Input(String),
+    #[error("model computation: {0}")]
+    Candle(#[from] candle_core::Error),
+}
+
+/// Keeps freed memory in the process instead of returning it to the OS
+/// after every op (glibc's default); measured ~3× faster training steps
+/// (notes/candle-cpu.md). Call once at program start. No-op off Linux glibc.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: mallopt only changes allocator thresholds; it is safe to call
+    // at any time and has no memory-safety preconditions.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, i32::MAX);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}

@@ -1,0 +1,214 @@
+//! Forward-pass benchmark: time per window, analytic FLOPs, achieved
+//! GFLOP/s, and the machine's f32 matmul rate measured in the same run.
+
+use std::fmt;
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use super::config::ModelConfig;
+use super::flops::flops_per_forward;
+use super::metadata::FrameMetadata;
+use super::rig3r::{ModelInput, Rig3r};
+use super::ModelError;
+
+/// What to benchmark.
+#[derive(Debug, Clone)]
+pub struct BenchOptions {
+    /// Frames per window for the `small` preset (24 = the paper's window).
+    pub small_frames: usize,
+    /// Frames per window for `large`; `None` skips it (a CPU forward at
+    /// 512×512 takes tens of seconds per frame).
+    pub large_frames: Option<usize>,
+    /// Timed forward passes per model, after one warm-up pass.
+    pub repeats: usize,
+    /// Side of the square matmul used as the reference rate.
+    pub matmul_size: usize,
+}
+
+impl Default for BenchOptions {
+    fn default() -> Self {
+        Self {
+            small_frames: 24,
+            large_frames: Some(2),
+            repeats: 5,
+            matmul_size: 1024,
+        }
+    }
+}
+
+/// One benchmarked model.
+#[derive(Debug, Clone)]
+pub struct BenchRow {
+    pub preset: String,
+    pub frames: usize,
+    pub params: usize,
+    /// Analytic FLOPs of one forward.
+    pub flops: u64,
+    /// Median seconds per forward.
+    pub median_s: f64,
+    /// Fastest forward.
+    pub min_s: f64,
+    /// `flops / median_s` in GFLOP/s.
+    pub gflops: f64,
+}
+
+/// Benchmark results; `Display` prints a table.
+#[derive(Debug, Clone)]
+pub struct BenchReport {
+    pub device: String,
+    pub matmul_size: usize,
+    /// f32 matmul GFLOP/s measured in this run.
+    pub matmul_gflops: f64,
+    pub rows: Vec<BenchRow>,
+}
+
+/// f32 matmul rate of `size`×`size` by `size`×`size` (best of `repeats`,
+/// after a warm-up).
+pub fn matmul_gflops(device: &Device, size: usize, repeats: usize) -> Result<f64, ModelError> {
+    let a = synthetic(&[size, size], 1, device)?;
+    let b = synthetic(&[size, size], 2, device)?;
+    a.matmul(&b)?;
+    let mut best = f64::INFINITY;
+    for _ in 0..repeats.max(1) {
+        let start = Instant::now();
+        let c = a.matmul(&b)?;
+        device.synchronize()?;
+        drop(c);
+        best = best.min(start.elapsed().as_secs_f64());
+    }
+    Ok(2.0 * (size as f64).powi(3) / best / 1e9)
+}
+
+/// Deterministic values in [0, 1) without a random generator.
+fn synthetic(dims: &[usize], salt: u64, device: &Device) -> Result<Tensor, ModelError> {
+    let count: usize = dims.iter().product();
+    let values: Vec<f32> = (0..count as u64)
+        .map(|i| {
+            let h = (i ^ (salt << 40)).wrapping_mul(0x9E37_79B9_7F4A_7C15) >> 40;
+            h as f32 / (1u64 << 24) as f32
+        })
+        .collect();
+    Ok(Tensor::from_vec(values, dims, device)?)
+}
+
+/// A window with every metadata field present.
+fn bench_input(
+    cfg: &ModelConfig,
+    frames: usize,
+    device: &Device,
+) -> Result<ModelInput, ModelError> {
+    let images = synthetic(&[frames, 3, cfg.image_height, cfg.image_width], 3, device)?;
+    let pixels = cfg.image_height * cfg.image_width;
+    let frames = (0..frames)
+        .map(|i| FrameMetadata {
+            frame_index: i,
+            camera_id: Some(i % 6),
+            time_s: Some((i / 6) as f64 * 0.1),
+            rig_raymap: Some(
+                (0..pixels)
+                    .flat_map(|_| [0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+                    .collect(),
+            ),
+        })
+        .collect();
+    Ok(ModelInput { images, frames })
+}
+
+fn bench_model(
+    preset: &str,
+    cfg: &ModelConfig,
+    frames: usize,
+    repeats: usize,
+    device: &Device,
+) -> Result<BenchRow, ModelError> {
+    let params = Rig3r::param_count(cfg)?.total;
+    let model = Rig3r::new_random(cfg, 0, device)?;
+    let input = bench_input(cfg, frames, device)?;
+    let run = || -> Result<f64, ModelError> {
+        let start = Instant::now();
+        let prediction = model.forward(&input)?;
+        device.synchronize()?;
+        let elapsed = start.elapsed().as_secs_f64();
+        drop(prediction);
+        Ok(elapsed)
+    };
+    run()?;
+    let mut times = (0..repeats.max(1))
+        .map(|_| run())
+        .collect::<Result<Vec<_>, _>>()?;
+    times.sort_by(f64::total_cmp);
+    let median_s = times[times.len() / 2];
+    let flops = flops_per_forward(cfg, frames).total();
+    Ok(BenchRow {
+        preset: preset.to_string(),
+        frames,
+        params,
+        flops,
+        median_s,
+        min_s: times[0],
+        gflops: flops as f64 / median_s / 1e9,
+    })
+}
+
+/// Times forward passes of the `small` (and optionally `large`) presets with
+/// random weights, and the matmul reference rate, on `device`.
+pub fn bench_forward(options: &BenchOptions, device: &Device) -> Result<BenchReport, ModelError> {
+    let matmul = matmul_gflops(device, options.matmul_size, 5)?;
+    let mut rows = vec![bench_model(
+        "small",
+        &ModelConfig::small(),
+        options.small_frames,
+        options.repeats,
+        device,
+    )?];
+    if let Some(frames) = options.large_frames {
+        // Large forwards are slow on CPU: fewer repeats.
+        let repeats = options.repeats.min(2);
+        rows.push(bench_model(
+            "large",
+            &ModelConfig::large(),
+            frames,
+            repeats,
+            device,
+        )?);
+    }
+    Ok(BenchReport {
+        device: format!("{device:?}"),
+        matmul_size: options.matmul_size,
+        matmul_gflops: matmul,
+        rows,
+    })
+}
+
+impl fmt::Display for BenchReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(
+            f,
+            "device {}: f32 matmul {n}x{n}: {:.1} GFLOP/s",
+            self.device,
+            self.matmul_gflops,
+            n = self.matmul_size
+        )?;
+        writeln!(
+            f,
+            "{:<7} {:>6} {:>12} {:>10} {:>10} {:>10} {:>9} {:>9}",
+            "preset", "frames", "params", "GFLOP", "median s", "min s", "GFLOP/s", "of matmul"
+        )?;
+        for row in &self.rows {
+            writeln!(
+                f,
+                "{:<7} {:>6} {:>12} {:>10.2} {:>10.4} {:>10.4} {:>9.1} {:>8.0}%",
+                row.preset,
+                row.frames,
+                row.params,
+                row.flops as f64 / 1e9,
+                row.median_s,
+                row.min_s,
+                row.gflops,
+                100.0 * row.gflops / self.matmul_gflops
+            )?;
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,105 @@
+//! ViT image encoder, applied to each image independently (paper §3.3).
+
+use candle_core::{Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use super::config::ModelConfig;
+use super::layers::LayerNorm;
+use super::ops::{count_flops, OpsMode};
+use super::transformer::{sincos_2d, Block};
+
+/// Non-overlapping patch embedding; weight (dim, 3, p, p) like a stride-p
+/// conv, computed as one gemm over flattened patches.
+#[derive(Debug, Clone)]
+pub struct PatchEmbed {
+    weight: Tensor,
+    bias: Tensor,
+    patch: usize,
+}
+
+impl PatchEmbed {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let p = cfg.patch_size;
+        let weight = vb.get_with_hints(
+            (cfg.enc_dim, 3, p, p),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: (1.0 / (3 * p * p) as f64).sqrt(),
+            },
+        )?;
+        let bias = vb.get_with_hints(cfg.enc_dim, "bias", Init::Const(0.0))?;
+        Ok(Self {
+            weight,
+            bias,
+            patch: p,
+        })
+    }
+
+    /// (N, 3, H, W) -> (N, rows*cols, dim)
+    pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+        let (n, c, h, w) = images.dims4()?;
+        let p = self.patch;
+        let (rows, cols) = (h / p, w / p);
+        let dim = self.weight.dim(0)?;
+        let patch_len = c * p * p;
+        count_flops(2 * (n * rows * cols * patch_len * dim) as u64);
+        // (N, C, rows, p, cols, p) -> (N, rows, cols, C, p, p): each row of the
+        // gemm input is one patch in the weight's (C, p, p) order.
+        let patches = images
+            .reshape((n, c, rows, p, cols, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .reshape((n * rows * cols, patch_len))?;
+        let kernel = self.weight.reshape((dim, patch_len))?;
+        patches
+            .matmul(&kernel.t()?)?
+            .broadcast_add(&self.bias)?
+            .reshape((n, rows * cols, dim))
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Encoder {
+    patch_embed: PatchEmbed,
+    /// Fixed 2D sine-cosine position embedding (1, P, dim); not a parameter.
+    pos_embed: Tensor,
+    blocks: Vec<Block>,
+    norm: LayerNorm,
+}
+
+impl Encoder {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let (rows, cols) = cfg.grid();
+        let patch_embed = PatchEmbed::new(cfg, vb.pp("patch_embed"))?;
+        let blocks = (0..cfg.enc_depth)
+            .map(|i| {
+                Block::new(
+                    cfg.enc_dim,
+                    cfg.enc_heads,
+                    cfg.mlp_ratio,
+                    cfg.layer_norm_eps,
+                    vb.pp(format!("blocks.{i}")),
+                )
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            patch_embed,
+            pos_embed: sincos_2d(rows, cols, cfg.enc_dim, vb.device())?,
+            blocks,
+            norm: LayerNorm::new(cfg.enc_dim, cfg.layer_norm_eps, vb.pp("norm"))?,
+        })
+    }
+
+    /// Images (N, 3, H, W) normalized to [-1, 1] -> tokens (N, P, enc_dim).
+    /// Attention runs within each image (batch axis = frame).
+    pub fn forward(&self, images: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        let mut xs = self
+            .patch_embed
+            .forward(images)?
+            .broadcast_add(&self.pos_embed)?;
+        for block in &self.blocks {
+            xs = block.forward(&xs, mode)?;
+        }
+        self.norm.forward(&xs, mode)
+    }
+}

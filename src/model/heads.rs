@@ -1,0 +1,261 @@
+//! Prediction heads (paper §3.3): a DPT pointmap + confidence head and two
+//! raymap heads (pose, rig) with shared structure.
+
+use candle_core::{Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+use super::config::ModelConfig;
+use super::layers::{Conv2d, Mlp, PatchUpsample, LINEAR_INIT_STD};
+use super::ops;
+
+/// Tokens (N, P, C) -> feature map (N, C, rows, cols).
+fn tokens_to_map(tokens: &Tensor, rows: usize, cols: usize) -> Result<Tensor> {
+    let (n, _, c) = tokens.dims3()?;
+    tokens.transpose(1, 2)?.reshape((n, c, rows, cols))
+}
+
+/// Bilinear resize, align_corners as in DPT's fusion blocks.
+fn resize(xs: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+    let (_, _, cur_h, cur_w) = xs.dims4()?;
+    if (cur_h, cur_w) == (h, w) {
+        return Ok(xs.clone());
+    }
+    xs.upsample_bilinear2d(h, w, true)
+}
+
+/// Reassemble stage: project tokens to `out_ch` and resample by a power of two.
+#[derive(Debug, Clone)]
+enum Resample {
+    Up(PatchUpsample),
+    Identity,
+    Down(Conv2d),
+}
+
+#[derive(Debug, Clone)]
+struct Reassemble {
+    project: Conv2d,
+    resample: Resample,
+}
+
+impl Reassemble {
+    /// `stage` 0..4: upsample x4, x2, keep, downsample x2 (DPT).
+    fn new(in_ch: usize, out_ch: usize, stage: usize, vb: VarBuilder) -> Result<Self> {
+        let project = Conv2d::new(in_ch, out_ch, 1, 1, true, vb.pp("project"))?;
+        let resample = match stage {
+            0 => Resample::Up(PatchUpsample::new(out_ch, out_ch, 4, vb.pp("resample"))?),
+            1 => Resample::Up(PatchUpsample::new(out_ch, out_ch, 2, vb.pp("resample"))?),
+            2 => Resample::Identity,
+            _ => Resample::Down(Conv2d::new(out_ch, out_ch, 3, 2, true, vb.pp("resample"))?),
+        };
+        Ok(Self { project, resample })
+    }
+
+    fn forward(&self, map: &Tensor) -> Result<Tensor> {
+        let xs = self.project.forward(map)?;
+        match &self.resample {
+            Resample::Up(up) => up.forward(&xs),
+            Resample::Identity => Ok(xs),
+            Resample::Down(down) => down.forward(&xs),
+        }
+    }
+}
+
+/// Residual conv unit: `x + conv2(relu(conv1(relu(x))))`.
+#[derive(Debug, Clone)]
+struct ResidualConvUnit {
+    conv1: Conv2d,
+    conv2: Conv2d,
+}
+
+impl ResidualConvUnit {
+    fn new(features: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            conv1: Conv2d::new(features, features, 3, 1, true, vb.pp("conv1"))?,
+            conv2: Conv2d::new(features, features, 3, 1, true, vb.pp("conv2"))?,
+        })
+    }
+
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let hidden = self.conv1.forward(&xs.relu()?)?;
+        xs + self.conv2.forward(&hidden.relu()?)?
+    }
+}
+
+/// DPT feature fusion block: add the skip (through a residual unit), refine,
+/// upsample to the next stage's size, 1x1 conv.
+#[derive(Debug, Clone)]
+struct FusionBlock {
+    /// Absent on the coarsest stage, which has no incoming path.
+    skip_unit: Option<ResidualConvUnit>,
+    refine_unit: ResidualConvUnit,
+    out_conv: Conv2d,
+}
+
+impl FusionBlock {
+    fn new(features: usize, has_path: bool, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            skip_unit: if has_path {
+                Some(ResidualConvUnit::new(features, vb.pp("rcu1"))?)
+            } else {
+                None
+            },
+            refine_unit: ResidualConvUnit::new(features, vb.pp("rcu2"))?,
+            out_conv: Conv2d::new(features, features, 1, 1, true, vb.pp("out_conv"))?,
+        })
+    }
+
+    fn forward(
+        &self,
+        path: Option<&Tensor>,
+        skip: &Tensor,
+        out_hw: (usize, usize),
+    ) -> Result<Tensor> {
+        let merged = match (path, &self.skip_unit) {
+            (Some(path), Some(unit)) => (path + unit.forward(skip)?)?,
+            _ => skip.clone(),
+        };
+        let refined = self.refine_unit.forward(&merged)?;
+        self.out_conv
+            .forward(&resize(&refined, out_hw.0, out_hw.1)?)
+    }
+}
+
+/// DPT pointmap head: 3D point (first image's frame) and confidence per pixel.
+#[derive(Debug, Clone)]
+pub struct DptHead {
+    reassemble: Vec<Reassemble>,
+    layer_rn: Vec<Conv2d>,
+    /// Index i = DPT's refinenet(i+1); fusion[3] is the coarsest.
+    fusion: Vec<FusionBlock>,
+    head_conv1: Conv2d,
+    head_conv2: Conv2d,
+    head_conv3: Conv2d,
+    grid: (usize, usize),
+    image_hw: (usize, usize),
+}
+
+impl DptHead {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let f = cfg.dpt_features;
+        let mut reassemble = Vec::with_capacity(4);
+        let mut layer_rn = Vec::with_capacity(4);
+        let mut fusion = Vec::with_capacity(4);
+        for (stage, &dim) in cfg.dpt_layer_dims.iter().enumerate() {
+            reassemble.push(Reassemble::new(
+                cfg.dec_dim,
+                dim,
+                stage,
+                vb.pp(format!("reassemble.{stage}")),
+            )?);
+            layer_rn.push(Conv2d::new(
+                dim,
+                f,
+                3,
+                1,
+                false,
+                vb.pp(format!("layer_rn.{stage}")),
+            )?);
+            fusion.push(FusionBlock::new(
+                f,
+                stage < 3,
+                vb.pp(format!("fusion.{stage}")),
+            )?);
+        }
+        Ok(Self {
+            reassemble,
+            layer_rn,
+            fusion,
+            head_conv1: Conv2d::new(f, f / 2, 3, 1, true, vb.pp("head.conv1"))?,
+            head_conv2: Conv2d::new(f / 2, cfg.dpt_head_hidden, 3, 1, true, vb.pp("head.conv2"))?,
+            // Small output init keeps random-init points and confidences O(1).
+            head_conv3: Conv2d::with_init(
+                cfg.dpt_head_hidden,
+                4,
+                1,
+                1,
+                true,
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: LINEAR_INIT_STD,
+                },
+                vb.pp("head.conv3"),
+            )?,
+            grid: cfg.grid(),
+            image_hw: (cfg.image_height, cfg.image_width),
+        })
+    }
+
+    /// Hook tokens (4 × (N, P, dec_dim)) -> (pointmap (N,H,W,3), confidence (N,H,W)).
+    pub fn forward(&self, hooks: &[Tensor]) -> Result<(Tensor, Tensor)> {
+        let (rows, cols) = self.grid;
+        let mut stages = Vec::with_capacity(4);
+        for ((tokens, reassemble), rn) in hooks.iter().zip(&self.reassemble).zip(&self.layer_rn) {
+            let map = tokens_to_map(tokens, rows, cols)?;
+            stages.push(rn.forward(&reassemble.forward(&map)?)?);
+        }
+        // Coarse to fine; each block upsamples to the next finer stage's size,
+        // the finest to twice its own size.
+        let (_, _, h0, w0) = stages[0].dims4()?;
+        let mut path: Option<Tensor> = None;
+        for stage in (0..4).rev() {
+            let out_hw = if stage == 0 {
+                (2 * h0, 2 * w0)
+            } else {
+                let (_, _, h, w) = stages[stage - 1].dims4()?;
+                (h, w)
+            };
+            path = Some(self.fusion[stage].forward(path.as_ref(), &stages[stage], out_hw)?);
+        }
+        let path = path.ok_or_else(|| candle_core::Error::Msg("DPT has no stages".into()))?;
+        let xs = self.head_conv1.forward(&path)?;
+        let xs = resize(&xs, self.image_hw.0, self.image_hw.1)?;
+        let xs = self.head_conv2.forward(&xs)?.relu()?;
+        let out = self.head_conv3.forward(&xs)?.permute((0, 2, 3, 1))?;
+        let pointmap = out.narrow(3, 0, 3)?.contiguous()?;
+        // Confidence 1 + exp(x) > 1 (DUSt3R); the clamp keeps it finite.
+        let confidence = (out.narrow(3, 3, 1)?.squeeze(3)?.clamp(-80.0, 80.0)?.exp()? + 1.0)?;
+        Ok((pointmap, confidence))
+    }
+}
+
+/// Raymap head: per-pixel ray directions from each patch token, and one
+/// camera centre per frame from the average-pooled tokens.
+#[derive(Debug, Clone)]
+pub struct RaymapHead {
+    rays: Mlp,
+    center: Mlp,
+    patch: usize,
+    grid: (usize, usize),
+}
+
+impl RaymapHead {
+    pub fn new(cfg: &ModelConfig, vb: VarBuilder) -> Result<Self> {
+        let p = cfg.patch_size;
+        Ok(Self {
+            rays: Mlp::new(cfg.dec_dim, cfg.ray_head_hidden, p * p * 3, vb.pp("rays"))?,
+            center: Mlp::new(cfg.dec_dim, cfg.ray_head_hidden, 3, vb.pp("center"))?,
+            patch: p,
+            grid: cfg.grid(),
+        })
+    }
+
+    /// Tokens (N, P, dec_dim) -> raymap (N, H, W, 6) `[dx, dy, dz, cx, cy, cz]`.
+    pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+        let (n, _, _) = tokens.dims3()?;
+        let (rows, cols) = self.grid;
+        let p = self.patch;
+        // (N, rows, cols, p, p, 3) -> (N, rows, p, cols, p, 3) = (N, H, W, 3)
+        let directions = self
+            .rays
+            .forward(tokens)?
+            .reshape((n, rows, cols, p, p, 3))?
+            .permute((0, 1, 3, 2, 4, 5))?
+            .reshape((n, rows * p, cols * p, 3))?;
+        let directions = ops::normalize_last_dim(&directions)?;
+        let center = self.center.forward(&tokens.mean(1)?)?;
+        let center = center
+            .reshape((n, 1, 1, 3))?
+            .broadcast_as((n, rows * p, cols * p, 3))?;
+        Tensor::cat(&[directions, center.contiguous()?], D::Minus1)
+    }
+}

@@ -1,0 +1,208 @@
+//! Basic layers with explicit init hints (used by the seeded init) and FLOP
+//! accounting. Weight layouts follow PyTorch so that checkpoints port 1:1.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Init, VarBuilder};
+
+use super::ops::{self, count_flops, OpsMode};
+
+/// Standard deviation of linear weights at init (ViT practice).
+pub const LINEAR_INIT_STD: f64 = 0.02;
+
+/// He-normal init for convs followed by ReLU.
+fn conv_init(fan_in: usize) -> Init {
+    Init::Randn {
+        mean: 0.0,
+        stdev: (2.0 / fan_in as f64).sqrt(),
+    }
+}
+
+/// `y = x W^T + b`; weight (out, in), bias (out).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl Linear {
+    pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(
+            (out_dim, in_dim),
+            "weight",
+            Init::Randn {
+                mean: 0.0,
+                stdev: LINEAR_INIT_STD,
+            },
+        )?;
+        let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+}
+
+impl Module for Linear {
+    /// Any leading dims; one gemm over all of them.
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let dims = xs.dims().to_vec();
+        let in_dim = *dims.last().unwrap_or(&0);
+        let (out_dim, _) = self.weight.dims2()?;
+        let rows = xs.elem_count() / in_dim.max(1);
+        count_flops(2 * (rows * in_dim * out_dim) as u64);
+        let flat = xs.reshape((rows, in_dim))?;
+        let ys = flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let mut out_dims = dims;
+        if let Some(last) = out_dims.last_mut() {
+            *last = out_dim;
+        }
+        ys.reshape(out_dims)
+    }
+}
+
+/// Layer norm over the last dim with weight and bias.
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(dim: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
+            eps,
+        })
+    }
+
+    pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        ops::layer_norm(xs, &self.weight, &self.bias, self.eps, mode)
+    }
+}
+
+/// 2D convolution, NCHW; weight (out, in, k, k), optional bias (out).
+#[derive(Debug, Clone)]
+pub struct Conv2d {
+    weight: Tensor,
+    bias: Option<Tensor>,
+    padding: usize,
+    stride: usize,
+}
+
+impl Conv2d {
+    pub fn new(
+        in_ch: usize,
+        out_ch: usize,
+        kernel: usize,
+        stride: usize,
+        bias: bool,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Self::with_init(
+            in_ch,
+            out_ch,
+            kernel,
+            stride,
+            bias,
+            conv_init(in_ch * kernel * kernel),
+            vb,
+        )
+    }
+
+    /// As `new`, with an explicit init of the weight.
+    pub fn with_init(
+        in_ch: usize,
+        out_ch: usize,
+        kernel: usize,
+        stride: usize,
+        bias: bool,
+        init: Init,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let weight = vb.get_with_hints((out_ch, in_ch, kernel, kernel), "weight", init)?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out_ch, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Self {
+            weight,
+            bias,
+            // "same" padding for odd kernels.
+            padding: kernel / 2,
+            stride,
+        })
+    }
+}
+
+impl Module for Conv2d {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (out_ch, in_ch, k, _) = self.weight.dims4()?;
+        let ys = xs
+            .contiguous()?
+            .conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+        let (n, _, h, w) = ys.dims4()?;
+        count_flops(2 * (n * h * w * out_ch * in_ch * k * k) as u64);
+        match &self.bias {
+            Some(b) => ys.broadcast_add(&b.reshape((1, out_ch, 1, 1))?),
+            None => Ok(ys),
+        }
+    }
+}
+
+/// Transposed convolution with kernel == stride (non-overlapping), as in
+/// DPT's upsampling reassemble stages. Weight (in, out, k, k) as in PyTorch.
+/// Computed as one gemm plus a pixel shuffle, which is exact for this case.
+#[derive(Debug, Clone)]
+pub struct PatchUpsample {
+    weight: Tensor,
+    bias: Tensor,
+}
+
+impl PatchUpsample {
+    pub fn new(in_ch: usize, out_ch: usize, factor: usize, vb: VarBuilder) -> Result<Self> {
+        let weight =
+            vb.get_with_hints((in_ch, out_ch, factor, factor), "weight", conv_init(in_ch))?;
+        let bias = vb.get_with_hints(out_ch, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias })
+    }
+}
+
+impl Module for PatchUpsample {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        let (in_ch, out_ch, k, _) = self.weight.dims4()?;
+        let (n, _, h, w) = xs.dims4()?;
+        count_flops(2 * (n * h * w * in_ch * out_ch * k * k) as u64);
+        // (n*h*w, in) @ (in, out*k*k)
+        let rows = xs.permute((0, 2, 3, 1))?.reshape((n * h * w, in_ch))?;
+        let kernel = self.weight.reshape((in_ch, out_ch * k * k))?;
+        let ys = rows.matmul(&kernel)?;
+        // (n, h, w, out, k, k) -> (n, out, h, k, w, k)
+        let ys = ys
+            .reshape((n, h, w, out_ch, k, k))?
+            .permute((0, 3, 1, 4, 2, 5))?
+            .reshape((n, out_ch, h * k, w * k))?;
+        ys.broadcast_add(&self.bias.reshape((1, out_ch, 1, 1))?)
+    }
+}
+
+/// Two-layer MLP with GELU.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(in_dim: usize, hidden: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: Linear::new(in_dim, hidden, vb.pp("fc1"))?,
+            fc2: Linear::new(hidden, out_dim, vb.pp("fc2"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&ops::gelu(&self.fc1.forward(xs)?)?)
+    }
+}
