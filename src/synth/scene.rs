@@ -15,7 +15,7 @@
 use nalgebra::{Isometry3, Point3, Vector3};
 use rayon::prelude::*;
 
-use super::trajectory::{Trajectory, TrajectoryKind, LANE_WIDTH};
+use super::trajectory::{Trajectory, TrajectoryKind, LANE_WIDTH, START_LANE_OFFSET};
 
 /// Lateral offset of the solid white edge line (outer edge of the lanes).
 pub const LANE_EDGE: f64 = 2.0 * LANE_WIDTH;
@@ -64,7 +64,7 @@ pub struct Rng {
 impl Rng {
     pub fn new(seed: u64) -> Rng {
         Rng {
-            state: mix64(seed ^ 0x5EED_0F_5CE4E),
+            state: mix64(seed ^ 0x5EE_D0F5_CE4E),
         }
     }
 
@@ -258,7 +258,7 @@ impl OrientedBox {
         }
     }
 
-    fn to_local(&self, x: f64, y: f64, z: f64) -> [f64; 3] {
+    fn local_from_world(&self, x: f64, y: f64, z: f64) -> [f64; 3] {
         [
             self.cos_yaw * x + self.sin_yaw * y,
             -self.sin_yaw * x + self.cos_yaw * y,
@@ -266,7 +266,7 @@ impl OrientedBox {
         ]
     }
 
-    fn to_world(&self, v: [f64; 3]) -> Vector3<f64> {
+    fn world_from_local(&self, v: [f64; 3]) -> Vector3<f64> {
         Vector3::new(
             self.cos_yaw * v[0] - self.sin_yaw * v[1],
             self.sin_yaw * v[0] + self.cos_yaw * v[1],
@@ -280,12 +280,12 @@ impl OrientedBox {
         dir: &Vector3<f64>,
         max_distance: f64,
     ) -> Option<ShapeHit> {
-        let o = self.to_local(
+        let o = self.local_from_world(
             origin.x - self.center.x,
             origin.y - self.center.y,
             origin.z - self.center.z,
         );
-        let d = self.to_local(dir.x, dir.y, dir.z);
+        let d = self.local_from_world(dir.x, dir.y, dir.z);
         let half = [self.half.x, self.half.y, self.half.z];
         let mut t_near = f64::NEG_INFINITY;
         let mut t_far = f64::INFINITY;
@@ -319,7 +319,7 @@ impl OrientedBox {
         normal_local[near_axis] = -d[near_axis].signum();
         Some(ShapeHit {
             distance: t_near,
-            normal: self.to_world(normal_local),
+            normal: self.world_from_local(normal_local),
             local: Point3::new(
                 o[0] + t_near * d[0],
                 o[1] + t_near * d[1],
@@ -330,7 +330,7 @@ impl OrientedBox {
     }
 
     fn signed_distance(&self, p: &Point3<f64>) -> f64 {
-        let local = self.to_local(
+        let local = self.local_from_world(
             p.x - self.center.x,
             p.y - self.center.y,
             p.z - self.center.z,
@@ -558,15 +558,29 @@ pub struct Primitive {
     pub material: Material,
 }
 
-/// A car driving along the road: `s(t) = start_s + speed * t` at a fixed lateral offset.
+/// A car driving along the road at a fixed lateral offset: `s(t) = start_s
+/// + speed * t`, or, when `follows_ego`, `start_s` ahead of the ego's own
+/// arc length (a lead car that brakes and stops with the ego).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MovingCar {
     pub start_s: f64,
-    /// Signed speed along s (negative: oncoming).
+    /// Signed speed along s (negative: oncoming); unused when `follows_ego`.
     pub speed: f64,
+    pub follows_ego: bool,
     pub lateral: f64,
     pub length: f64,
     pub colour: [f32; 3],
+}
+
+impl MovingCar {
+    /// Arc length of the car's centre at time `t_s`.
+    pub fn arc_length(&self, trajectory: &Trajectory, t_s: f64) -> f64 {
+        if self.follows_ego {
+            trajectory.arc_length(t_s) + self.start_s
+        } else {
+            self.start_s + self.speed * t_s
+        }
+    }
 }
 
 const CAR_WIDTH: f64 = 1.8;
@@ -1038,6 +1052,7 @@ impl Scene {
             moving_cars.push(MovingCar {
                 start_s: meet_s + speed * meet_time,
                 speed: -speed,
+                follows_ego: false,
                 lateral: (0.5 + lane as f64) * LANE_WIDTH,
                 length: rng.range(4.0, 4.9),
                 colour: *rng.pick(&CAR_COLOURS),
@@ -1048,7 +1063,20 @@ impl Scene {
             moving_cars.push(MovingCar {
                 start_s: rng.range(-25.0, 35.0),
                 speed: trajectory.cruise_speed() * rng.range(0.7, 1.3) + 1.0,
+                follows_ego: false,
                 lateral: -1.5 * LANE_WIDTH,
+                length: rng.range(4.0, 4.9),
+                colour: *rng.pick(&CAR_COLOURS),
+            });
+        }
+        // A lead car in the ego's start lane keeping a constant gap: moving,
+        // yet static relative to the ego (a classic hard case).
+        if rng.chance(0.6) {
+            moving_cars.push(MovingCar {
+                start_s: rng.range(14.0, 25.0),
+                speed: 0.0,
+                follows_ego: true,
+                lateral: START_LANE_OFFSET,
                 length: rng.range(4.0, 4.9),
                 colour: *rng.pick(&CAR_COLOURS),
             });
@@ -1326,8 +1354,9 @@ impl Scene {
             .moving_cars
             .iter()
             .flat_map(|car| {
-                let s = car.start_s + car.speed * t_s;
-                let (centre, heading) = self.trajectory.road_pose(s);
+                let (centre, heading) = self
+                    .trajectory
+                    .road_pose(car.arc_length(&self.trajectory, t_s));
                 let x = centre[0] - car.lateral * heading.sin();
                 let y = centre[1] + car.lateral * heading.cos();
                 car_primitives(x, y, heading, car.length, car.colour)
@@ -1966,6 +1995,26 @@ mod tests {
                 s += 2.0;
             }
         }
+    }
+
+    #[test]
+    fn moving_cars_move_and_lead_car_keeps_its_gap() {
+        let mut lead_cars = 0;
+        for seed in 0..6 {
+            let scene = test_scene(TrajectoryKind::StopAndGo, seed);
+            let (early, late) = (scene.at(0.0), scene.at(3.0));
+            assert!(early.moving_primitives().len() >= 3 * 3);
+            assert_ne!(early.moving_primitives(), late.moving_primitives());
+            let trajectory = scene.trajectory();
+            for car in scene.moving_cars().iter().filter(|car| car.follows_ego) {
+                lead_cars += 1;
+                for t in [0.0, 2.5, 5.0, 7.5] {
+                    let gap = car.arc_length(trajectory, t) - trajectory.arc_length(t);
+                    assert!((gap - car.start_s).abs() < 1e-9);
+                }
+            }
+        }
+        assert!(lead_cars > 0);
     }
 
     #[test]
