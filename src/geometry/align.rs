@@ -5,7 +5,7 @@
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::rotation::{check_weights, svd3, weight_at};
+use super::rotation::{check_weights, positive_finite, svd3, weight_at};
 use super::GeometryError;
 
 /// Singular values of the cross-covariance below this fraction of the largest
@@ -146,7 +146,7 @@ fn umeyama(
         });
     }
     let total_weight: f64 = usable.iter().map(|(weight, _, _)| weight).sum();
-    if !(total_weight > 0.0) || !total_weight.is_finite() {
+    if !positive_finite(total_weight) {
         return Err(GeometryError::ZeroWeight { what });
     }
     let src_mean = usable
@@ -169,7 +169,7 @@ fn umeyama(
     cross_covariance /= total_weight;
     src_variance /= total_weight;
     let (u, singular_values, v_t) = svd3(&cross_covariance, what)?;
-    if !(src_variance > 0.0) || !(singular_values[0] > 0.0) {
+    if !positive_finite(src_variance) || !positive_finite(singular_values[0]) {
         return Err(GeometryError::Degenerate {
             what,
             why: "all points coincide",
@@ -190,7 +190,7 @@ fn umeyama(
     } else {
         1.0
     };
-    if !(scale > 0.0) || !scale.is_finite() {
+    if !positive_finite(scale) {
         return Err(GeometryError::Degenerate {
             what,
             why: "non-positive scale",

@@ -14,7 +14,9 @@
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
 
-use super::rotation::{all_finite, check_weights, rotation_between_directions, weight_at};
+use super::rotation::{
+    all_finite, check_weights, positive_finite, rotation_between_directions, weight_at,
+};
 use super::GeometryError;
 use crate::camera::Intrinsics;
 
@@ -237,7 +239,7 @@ pub fn recover_centre(
         weighted_sum += weight * centre;
         total_weight += weight;
     }
-    if !(total_weight > 0.0) || !total_weight.is_finite() {
+    if !positive_finite(total_weight) {
         return Err(GeometryError::ZeroWeight { what: WHAT });
     }
     Ok(weighted_sum / total_weight)
@@ -358,7 +360,7 @@ impl Observations {
             }
         }
         let norm = sum.norm();
-        if !(norm > 0.0) || !norm.is_finite() {
+        if !positive_finite(norm) {
             return Err(GeometryError::Degenerate {
                 what: "optical axis from raymap",
                 why: "no usable mirrored pixel pairs",
@@ -416,10 +418,7 @@ impl Observations {
                 (isotropic, isotropic)
             }
         };
-        if !(inverse_fx_squared > 0.0 && inverse_fy_squared > 0.0)
-            || !inverse_fx_squared.is_finite()
-            || !inverse_fy_squared.is_finite()
-        {
+        if !(positive_finite(inverse_fx_squared) && positive_finite(inverse_fy_squared)) {
             return Err(GeometryError::Degenerate {
                 what: WHAT,
                 why: "rays are not consistent with a pinhole camera",
@@ -463,10 +462,7 @@ impl Observations {
         }
         let inverse_fx = s_x_ratio / s_xx;
         let inverse_fy = s_y_ratio / s_yy;
-        if !(inverse_fx > 0.0 && inverse_fy > 0.0)
-            || !inverse_fx.is_finite()
-            || !inverse_fy.is_finite()
-        {
+        if !(positive_finite(inverse_fx) && positive_finite(inverse_fy)) {
             return Err(GeometryError::Degenerate {
                 what: WHAT,
                 why: "rays are not consistent with a pinhole camera",

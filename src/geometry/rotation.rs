@@ -13,12 +13,12 @@ const SVD_MAX_ITERATIONS: usize = 200;
 /// deciding whether a cross-covariance determines a rotation.
 const RANK_TOLERANCE: f64 = 1e-10;
 
+/// `(U, singular values, V^T)` of a 3x3 matrix.
+pub(crate) type Svd3 = (Matrix3<f64>, Vector3<f64>, Matrix3<f64>);
+
 /// SVD of a 3x3 matrix with ordered singular values, or an error instead of a
 /// hang or panic on non-finite input.
-pub(crate) fn svd3(
-    matrix: &Matrix3<f64>,
-    what: &'static str,
-) -> Result<(Matrix3<f64>, Vector3<f64>, Matrix3<f64>), GeometryError> {
+pub(crate) fn svd3(matrix: &Matrix3<f64>, what: &'static str) -> Result<Svd3, GeometryError> {
     if matrix.iter().any(|value| !value.is_finite()) {
         return Err(GeometryError::Degenerate {
             what,
@@ -43,7 +43,7 @@ pub fn project_to_so3(
 ) -> Result<Rotation3<f64>, GeometryError> {
     let (u, singular_values, v_t) = svd3(matrix, what)?;
     let largest = singular_values[0];
-    if !(largest > 0.0) {
+    if !positive_finite(largest) {
         return Err(GeometryError::Degenerate {
             what,
             why: "zero matrix",
@@ -159,6 +159,11 @@ pub(crate) fn check_weights(
         }),
         _ => Ok(()),
     }
+}
+
+/// True for finite values above zero (false for NaN).
+pub(crate) fn positive_finite(value: f64) -> bool {
+    value.is_finite() && value > 0.0
 }
 
 pub(crate) fn all_finite(vector: &Vector3<f64>) -> bool {
