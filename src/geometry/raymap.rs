@@ -9,7 +9,9 @@
 //! and then alternates two closed-form steps, each using every pixel:
 //! focal lengths by linear least squares, rotation by the SVD of the
 //! camera/world ray cross-covariance (Arun et al.). Both are exact on raymaps
-//! of pinhole cameras with a centred principal point.
+//! of pinhole cameras with a centred principal point. With direction noise σ
+//! the rotation error is linear in σ; the focal fit (a ratio of noisy ray
+//! components) adds a small second-order bias of order σ² (1 + tan²θ).
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use serde::{Deserialize, Serialize};
