@@ -12,9 +12,18 @@ pub enum Distortion {
     #[default]
     None,
     /// OpenCV plumb_bob: k1, k2, p1, p2, k3.
-    PlumbBob { k1: f64, k2: f64, p1: f64, p2: f64, k3: f64 },
+    PlumbBob {
+        k1: f64,
+        k2: f64,
+        p1: f64,
+        p2: f64,
+        k3: f64,
+    },
     /// Any other model, kept verbatim so nothing is lost.
-    Other { model: String, coefficients: Vec<f64> },
+    Other {
+        model: String,
+        coefficients: Vec<f64>,
+    },
 }
 
 impl Distortion {
@@ -24,10 +33,17 @@ impl Distortion {
             return Distortion::None;
         }
         match model {
-            "plumb_bob" if d.len() >= 5 => {
-                Distortion::PlumbBob { k1: d[0], k2: d[1], p1: d[2], p2: d[3], k3: d[4] }
-            }
-            _ => Distortion::Other { model: model.to_string(), coefficients: d.to_vec() },
+            "plumb_bob" if d.len() >= 5 => Distortion::PlumbBob {
+                k1: d[0],
+                k2: d[1],
+                p1: d[2],
+                p2: d[3],
+                k3: d[4],
+            },
+            _ => Distortion::Other {
+                model: model.to_string(),
+                coefficients: d.to_vec(),
+            },
         }
     }
 
@@ -38,7 +54,10 @@ impl Distortion {
             Distortion::PlumbBob { k1, k2, p1, p2, k3 } => {
                 ("plumb_bob".to_string(), vec![*k1, *k2, *p1, *p2, *k3])
             }
-            Distortion::Other { model, coefficients } => (model.clone(), coefficients.clone()),
+            Distortion::Other {
+                model,
+                coefficients,
+            } => (model.clone(), coefficients.clone()),
         }
     }
 }
@@ -95,11 +114,22 @@ impl Intrinsics {
         if p_cam.z <= 1e-9 {
             return None;
         }
-        Some((self.fx * p_cam.x / p_cam.z + self.cx, self.fy * p_cam.y / p_cam.z + self.cy))
+        Some((
+            self.fx * p_cam.x / p_cam.z + self.cx,
+            self.fy * p_cam.y / p_cam.z + self.cy,
+        ))
     }
 
     /// The same camera seen through an image scaled by (sx, sy) and then shifted by (ox, oy) pixels.
-    pub fn scaled_and_shifted(&self, sx: f64, sy: f64, ox: f64, oy: f64, width: u32, height: u32) -> Self {
+    pub fn scaled_and_shifted(
+        &self,
+        sx: f64,
+        sy: f64,
+        ox: f64,
+        oy: f64,
+        width: u32,
+        height: u32,
+    ) -> Self {
         Intrinsics {
             width,
             height,
@@ -139,6 +169,9 @@ mod tests {
         let d = Distortion::from_model("plumb_bob", &[0.1, -0.01, 0.0, 0.0, 0.001]);
         assert!(matches!(d, Distortion::PlumbBob { .. }));
         assert_eq!(d.to_model().1, vec![0.1, -0.01, 0.0, 0.0, 0.001]);
-        assert_eq!(Distortion::from_model("plumb_bob", &[0.0; 5]), Distortion::None);
+        assert_eq!(
+            Distortion::from_model("plumb_bob", &[0.0; 5]),
+            Distortion::None
+        );
     }
 }

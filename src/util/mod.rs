@@ -1,1 +1,4 @@
 //! Small shared helpers.
+
+pub mod atomic_file;
+pub mod progress;

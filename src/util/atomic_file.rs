@@ -1,0 +1,126 @@
+//! Outputs are written to a temporary file beside the destination and
+//! renamed into place only when complete, so a crash never leaves a
+//! half-written file under the real name and the input is never touched.
+
+use std::fs::File;
+use std::io::BufWriter;
+use std::path::{Path, PathBuf};
+
+/// A file being written; `commit` renames it into place, dropping without commit removes it.
+pub struct AtomicFile {
+    temporary: PathBuf,
+    destination: PathBuf,
+    committed: bool,
+}
+
+impl AtomicFile {
+    /// Create the temporary file. Refuses when `destination` is one of `inputs`.
+    pub fn create(
+        destination: &Path,
+        inputs: &[&Path],
+    ) -> std::io::Result<(AtomicFile, BufWriter<File>)> {
+        for input in inputs {
+            if same_file(destination, input) {
+                return Err(std::io::Error::new(
+                    std::io::ErrorKind::InvalidInput,
+                    format!(
+                        "output {} is the input file; refusing to overwrite it",
+                        destination.display()
+                    ),
+                ));
+            }
+        }
+        let dir = destination
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        let name = destination
+            .file_name()
+            .map(|n| n.to_string_lossy().to_string())
+            .unwrap_or_else(|| "out".into());
+        let temporary = dir.join(format!(".{name}.{}.partial", std::process::id()));
+        let file = File::create(&temporary).map_err(|e| {
+            std::io::Error::new(
+                e.kind(),
+                format!("cannot create {}: {e}", temporary.display()),
+            )
+        })?;
+        Ok((
+            AtomicFile {
+                temporary,
+                destination: destination.to_path_buf(),
+                committed: false,
+            },
+            BufWriter::with_capacity(1 << 20, file),
+        ))
+    }
+
+    pub fn commit(mut self) -> std::io::Result<()> {
+        std::fs::rename(&self.temporary, &self.destination).map_err(|e| {
+            std::io::Error::new(
+                e.kind(),
+                format!(
+                    "cannot rename {} to {}: {e}",
+                    self.temporary.display(),
+                    self.destination.display()
+                ),
+            )
+        })?;
+        self.committed = true;
+        Ok(())
+    }
+}
+
+impl Drop for AtomicFile {
+    fn drop(&mut self) {
+        if !self.committed {
+            let _ = std::fs::remove_file(&self.temporary);
+        }
+    }
+}
+
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::io::Write;
+
+    #[test]
+    fn commit_renames_and_drop_cleans_up() {
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("out.mcap");
+        let (file, mut w) = AtomicFile::create(&dest, &[]).unwrap();
+        w.write_all(b"x").unwrap();
+        drop(w);
+        assert!(!dest.exists());
+        file.commit().unwrap();
+        assert_eq!(std::fs::read(&dest).unwrap(), b"x");
+        {
+            let (_file, mut w) = AtomicFile::create(&dir.path().join("b"), &[]).unwrap();
+            w.write_all(b"y").unwrap();
+        }
+        assert_eq!(
+            std::fs::read_dir(dir.path()).unwrap().count(),
+            1,
+            "partial file removed"
+        );
+    }
+
+    #[test]
+    fn refuses_to_overwrite_input() {
+        let dir = tempfile::tempdir().unwrap();
+        let input = dir.path().join("in.mcap");
+        std::fs::write(&input, b"data").unwrap();
+        let err = AtomicFile::create(&dir.path().join("./in.mcap"), &[&input])
+            .err()
+            .unwrap();
+        assert!(err.to_string().contains("is the input file"));
+        assert_eq!(std::fs::read(&input).unwrap(), b"data");
+    }
+}

@@ -1,0 +1,218 @@
+//! Bad input gives a clear message (file, channel, what is wrong), never a
+//! panic, and the readable frames still come out.
+
+use std::path::Path;
+
+use rig3r::camera::Intrinsics;
+use rig3r::log::write::{MessageType, TypedWriter};
+use rig3r::log::{LogReader, WireEncoding};
+
+fn jpeg(width: u32, height: u32, shade: u8) -> Vec<u8> {
+    let image = image::RgbImage::from_fn(width, height, |x, y| {
+        image::Rgb([shade, (x * 7) as u8, (y * 5) as u8])
+    });
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+        .encode_image(&image)
+        .unwrap();
+    bytes
+}
+
+/// A one-camera log whose frames are given as JPEG bytes, plus a calibration on `calib_frame_id`.
+fn write_log(
+    path: &Path,
+    encoding: WireEncoding,
+    frames: &[Vec<u8>],
+    calib_frame_id: Option<&str>,
+) {
+    let file = std::io::BufWriter::new(std::fs::File::create(path).unwrap());
+    let mut writer = TypedWriter::new(file, encoding).unwrap();
+    let image = writer
+        .channel("/camera/front/compressed", MessageType::CompressedImage)
+        .unwrap();
+    let calib = writer
+        .channel("/camera/front/camera_info", MessageType::Calibration)
+        .unwrap();
+    for (i, data) in frames.iter().enumerate() {
+        let t = 1_000_000_000 + i as u64 * 100_000_000;
+        if let Some(frame_id) = calib_frame_id {
+            writer
+                .calibration(
+                    calib,
+                    t,
+                    frame_id,
+                    &Intrinsics::centered(32, 24, 30.0, 30.0),
+                )
+                .unwrap();
+        }
+        writer
+            .compressed_image(image, t, "cam_front", "jpeg", data)
+            .unwrap();
+    }
+    writer.finish().unwrap();
+}
+
+#[test]
+fn jpeg_that_fails_to_decode_is_reported_and_the_rest_come_out() {
+    for encoding in [WireEncoding::Protobuf, WireEncoding::Cdr] {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("badjpeg.mcap");
+        let mut broken = jpeg(32, 24, 9);
+        broken.truncate(40);
+        let frames = vec![jpeg(32, 24, 1), broken, jpeg(32, 24, 3)];
+        write_log(&path, encoding, &frames, Some("cam_front"));
+        let reader = LogReader::open(&path).unwrap();
+        let results: Vec<_> = reader.frames().unwrap().collect();
+        assert_eq!(results.len(), 3);
+        assert!(results[0].is_ok() && results[2].is_ok());
+        let err = results[1].as_ref().unwrap_err().to_string();
+        assert!(err.contains("badjpeg.mcap"), "{err}");
+        assert!(err.contains("/camera/front/compressed"), "{err}");
+        assert!(
+            err.contains("message 1") && err.contains("cannot decode"),
+            "{err}"
+        );
+    }
+}
+
+#[test]
+fn mismatched_image_sizes_on_one_channel_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("sizes.mcap");
+    let frames = vec![jpeg(32, 24, 1), jpeg(40, 24, 2), jpeg(32, 24, 3)];
+    write_log(&path, WireEncoding::Protobuf, &frames, Some("cam_front"));
+    let reader = LogReader::open(&path).unwrap();
+    let results: Vec<_> = reader.frames().unwrap().collect();
+    assert_eq!(results.iter().filter(|r| r.is_ok()).count(), 2);
+    let err = results[1].as_ref().unwrap_err().to_string();
+    assert!(
+        err.contains("sizes.mcap") && err.contains("/camera/front/compressed"),
+        "{err}"
+    );
+    assert!(err.contains("40x24") && err.contains("32x24"), "{err}");
+}
+
+#[test]
+fn calibration_matching_no_image_channel_is_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("calib.mcap");
+    write_log(
+        &path,
+        WireEncoding::Cdr,
+        &[jpeg(32, 24, 1)],
+        Some("cam_rear"),
+    );
+    let reader = LogReader::open(&path).unwrap();
+    let warnings = reader.info.warnings.join("\n");
+    assert!(warnings.contains("calib.mcap"), "{warnings}");
+    assert!(
+        warnings.contains("/camera/front/camera_info")
+            && warnings.contains("'cam_rear' matches no image channel"),
+        "{warnings}"
+    );
+    assert!(
+        warnings.contains("/camera/front/compressed: no calibration with frame_id 'cam_front'"),
+        "{warnings}"
+    );
+    assert!(reader.info.cameras[0].intrinsics.is_none());
+    assert_eq!(reader.frames().unwrap().filter(|f| f.is_ok()).count(), 1);
+}
+
+#[test]
+fn log_without_camera_channels_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("nocams.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut writer = TypedWriter::new(file, WireEncoding::Protobuf).unwrap();
+    let calib = writer
+        .channel("/camera/front/camera_info", MessageType::Calibration)
+        .unwrap();
+    writer
+        .calibration(
+            calib,
+            5,
+            "cam_front",
+            &Intrinsics::centered(32, 24, 30.0, 30.0),
+        )
+        .unwrap();
+    writer.finish().unwrap();
+    let reader = LogReader::open(&path).unwrap();
+    let err = reader.require_cameras().unwrap_err().to_string();
+    assert!(
+        err.contains("nocams.mcap") && err.contains("no camera channels"),
+        "{err}"
+    );
+    assert!(
+        err.contains("/camera/front/camera_info [foxglove.CameraCalibration]"),
+        "{err}"
+    );
+}
+
+#[test]
+fn truncated_camera_log_yields_the_complete_frames_with_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("full.mcap");
+    // Long enough to span several chunks, so part of the log survives the cut.
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 4.0,
+        lidar_hz: 0.0,
+        ..Default::default()
+    };
+    let manifest = rig3r::synth::synthesize(&config, &path, |_, _| {}).unwrap();
+    let total = manifest.frames.len();
+    let bytes = std::fs::read(&path).unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
+    let reader = LogReader::open(&cut).unwrap();
+    let warning = reader
+        .info
+        .warnings
+        .iter()
+        .find(|w| w.contains("damaged or truncated"))
+        .expect("warning");
+    assert!(
+        warning.contains("cut.mcap") && warning.contains("bytes were skipped"),
+        "{warning}"
+    );
+    let read = reader.frames().unwrap().filter(|f| f.is_ok()).count();
+    assert!(read > 0 && read < total, "read {read} of {total} frames");
+    assert_eq!(
+        read as u64,
+        reader
+            .info
+            .cameras
+            .iter()
+            .map(|c| c.frame_count)
+            .sum::<u64>()
+    );
+}
+
+#[test]
+fn cli_reports_errors_without_panicking() {
+    let binary = env!("CARGO_BIN_EXE_rig3r");
+    let output = std::process::Command::new(binary)
+        .args(["inspect", "/nonexistent/drive.mcap"])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("/nonexistent/drive.mcap") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+
+    let dir = tempfile::tempdir().unwrap();
+    let text = dir.path().join("notes.mcap");
+    std::fs::write(&text, b"not a log").unwrap();
+    let output = std::process::Command::new(binary)
+        .arg("inspect")
+        .arg(&text)
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("not a readable MCAP file") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+}
