@@ -6,7 +6,7 @@ use candle_nn::{Init, VarBuilder};
 
 use super::config::ModelConfig;
 use super::layers::{Conv2d, Mlp, PatchUpsample, LINEAR_INIT_STD};
-use super::ops;
+use super::ops::{self, OpsMode};
 
 /// Tokens (N, P, C) -> feature map (N, C, rows, cols).
 fn tokens_to_map(tokens: &Tensor, rows: usize, cols: usize) -> Result<Tensor> {
@@ -50,12 +50,12 @@ impl Reassemble {
         Ok(Self { project, resample })
     }
 
-    fn forward(&self, map: &Tensor) -> Result<Tensor> {
-        let xs = self.project.forward(map)?;
+    fn forward(&self, map: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        let xs = self.project.forward(map, mode)?;
         match &self.resample {
             Resample::Up(up) => up.forward(&xs),
             Resample::Identity => Ok(xs),
-            Resample::Down(down) => down.forward(&xs),
+            Resample::Down(down) => down.forward(&xs, mode),
         }
     }
 }
@@ -75,9 +75,9 @@ impl ResidualConvUnit {
         })
     }
 
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        let hidden = self.conv1.forward(&xs.relu()?)?;
-        xs + self.conv2.forward(&hidden.relu()?)?
+    fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        let hidden = self.conv1.forward(&xs.relu()?, mode)?;
+        xs + self.conv2.forward(&hidden.relu()?, mode)?
     }
 }
 
@@ -109,14 +109,15 @@ impl FusionBlock {
         path: Option<&Tensor>,
         skip: &Tensor,
         out_hw: (usize, usize),
+        mode: OpsMode,
     ) -> Result<Tensor> {
         let merged = match (path, &self.skip_unit) {
-            (Some(path), Some(unit)) => (path + unit.forward(skip)?)?,
+            (Some(path), Some(unit)) => (path + unit.forward(skip, mode)?)?,
             _ => skip.clone(),
         };
-        let refined = self.refine_unit.forward(&merged)?;
+        let refined = self.refine_unit.forward(&merged, mode)?;
         self.out_conv
-            .forward(&resize(&refined, out_hw.0, out_hw.1)?)
+            .forward(&resize(&refined, out_hw.0, out_hw.1)?, mode)
     }
 }
 
@@ -186,12 +187,12 @@ impl DptHead {
     }
 
     /// Hook tokens (4 × (N, P, dec_dim)) -> (pointmap (N,H,W,3), confidence (N,H,W)).
-    pub fn forward(&self, hooks: &[Tensor]) -> Result<(Tensor, Tensor)> {
+    pub fn forward(&self, hooks: &[Tensor], mode: OpsMode) -> Result<(Tensor, Tensor)> {
         let (rows, cols) = self.grid;
         let mut stages = Vec::with_capacity(4);
         for ((tokens, reassemble), rn) in hooks.iter().zip(&self.reassemble).zip(&self.layer_rn) {
             let map = tokens_to_map(tokens, rows, cols)?;
-            stages.push(rn.forward(&reassemble.forward(&map)?)?);
+            stages.push(rn.forward(&reassemble.forward(&map, mode)?, mode)?);
         }
         // Coarse to fine; each block upsamples to the next finer stage's size,
         // the finest to twice its own size.
@@ -204,13 +205,13 @@ impl DptHead {
                 let (_, _, h, w) = stages[stage - 1].dims4()?;
                 (h, w)
             };
-            path = Some(self.fusion[stage].forward(path.as_ref(), &stages[stage], out_hw)?);
+            path = Some(self.fusion[stage].forward(path.as_ref(), &stages[stage], out_hw, mode)?);
         }
         let path = path.ok_or_else(|| candle_core::Error::Msg("DPT has no stages".into()))?;
-        let xs = self.head_conv1.forward(&path)?;
+        let xs = self.head_conv1.forward(&path, mode)?;
         let xs = resize(&xs, self.image_hw.0, self.image_hw.1)?;
-        let xs = self.head_conv2.forward(&xs)?.relu()?;
-        let out = self.head_conv3.forward(&xs)?.permute((0, 2, 3, 1))?;
+        let xs = self.head_conv2.forward(&xs, mode)?.relu()?;
+        let out = self.head_conv3.forward(&xs, mode)?.permute((0, 2, 3, 1))?;
         let pointmap = out.narrow(3, 0, 3)?.contiguous()?;
         // Confidence 1 + exp(x) > 1 (DUSt3R); the clamp keeps it finite.
         let confidence = (out.narrow(3, 3, 1)?.squeeze(3)?.clamp(-80.0, 80.0)?.exp()? + 1.0)?;
@@ -240,19 +241,19 @@ impl RaymapHead {
     }
 
     /// Tokens (N, P, dec_dim) -> raymap (N, H, W, 6) `[dx, dy, dz, cx, cy, cz]`.
-    pub fn forward(&self, tokens: &Tensor) -> Result<Tensor> {
+    pub fn forward(&self, tokens: &Tensor, mode: OpsMode) -> Result<Tensor> {
         let (n, _, _) = tokens.dims3()?;
         let (rows, cols) = self.grid;
         let p = self.patch;
         // (N, rows, cols, p, p, 3) -> (N, rows, p, cols, p, 3) = (N, H, W, 3)
         let directions = self
             .rays
-            .forward(tokens)?
+            .forward(tokens, mode)?
             .reshape((n, rows, cols, p, p, 3))?
             .permute((0, 1, 3, 2, 4, 5))?
             .reshape((n, rows * p, cols * p, 3))?;
         let directions = ops::normalize_last_dim(&directions)?;
-        let center = self.center.forward(&tokens.mean(1)?)?;
+        let center = self.center.forward(&tokens.mean(1)?, mode)?;
         let center = center
             .reshape((n, 1, 1, 3))?
             .broadcast_as((n, rows * p, cols * p, 3))?;

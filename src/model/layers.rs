@@ -4,6 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use super::cpu_conv;
 use super::ops::{self, count_flops, OpsMode};
 
 /// Standard deviation of linear weights at init (ViT practice).
@@ -134,18 +135,31 @@ impl Conv2d {
     }
 }
 
-impl Module for Conv2d {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+impl Conv2d {
+    /// In `Fused` mode, 3×3 stride-1 convs on the CPU use the gemm kernel of
+    /// `cpu_conv` (no backward); everything else uses candle's conv2d.
+    pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
         let (out_ch, in_ch, k, _) = self.weight.dims4()?;
-        let ys = xs
-            .contiguous()?
-            .conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+        let fast = if mode == OpsMode::Fused && k == 3 && self.stride == 1 {
+            cpu_conv::conv3x3_same(xs, &self.weight, self.bias.as_ref())?
+        } else {
+            None
+        };
+        let ys = match fast {
+            Some(ys) => ys,
+            None => {
+                let ys = xs
+                    .contiguous()?
+                    .conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+                match &self.bias {
+                    Some(b) => ys.broadcast_add(&b.reshape((1, out_ch, 1, 1))?)?,
+                    None => ys,
+                }
+            }
+        };
         let (n, _, h, w) = ys.dims4()?;
         count_flops(2 * (n * h * w * out_ch * in_ch * k * k) as u64);
-        match &self.bias {
-            Some(b) => ys.broadcast_add(&b.reshape((1, out_ch, 1, 1))?),
-            None => Ok(ys),
-        }
+        Ok(ys)
     }
 }
 
@@ -201,8 +215,8 @@ impl Mlp {
     }
 }
 
-impl Module for Mlp {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&ops::gelu(&self.fc1.forward(xs)?)?)
+impl Mlp {
+    pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        self.fc2.forward(&ops::gelu(&self.fc1.forward(xs)?, mode)?)
     }
 }

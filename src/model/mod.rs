@@ -11,6 +11,8 @@
 
 mod bench;
 mod config;
+mod cpu_conv;
+mod cpu_kernels;
 mod decoder;
 mod encoder;
 mod flops;

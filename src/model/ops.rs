@@ -10,6 +10,8 @@ use std::cell::Cell;
 
 use candle_core::{DType, Result, Tensor, D};
 
+use super::cpu_kernels;
+
 /// Which kernels the forward pass uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum OpsMode {
@@ -54,13 +56,22 @@ pub fn layer_norm(
 /// Softmax over the last dimension.
 pub fn softmax_last_dim(xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
     match mode {
-        OpsMode::Fused => candle_nn::ops::softmax_last_dim(&xs.contiguous()?),
+        OpsMode::Fused => match cpu_kernels::softmax_last_dim(xs)? {
+            Some(ys) => Ok(ys),
+            None => candle_nn::ops::softmax_last_dim(&xs.contiguous()?),
+        },
         OpsMode::Differentiable => candle_nn::ops::softmax(xs, D::Minus1),
     }
 }
 
-/// GELU (tanh approximation; candle's op has a backward in both modes).
-pub fn gelu(xs: &Tensor) -> Result<Tensor> {
+/// GELU (tanh approximation). Fused mode uses the vectorized CPU kernel;
+/// candle's op (with backward) otherwise.
+pub fn gelu(xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+    if mode == OpsMode::Fused {
+        if let Some(ys) = cpu_kernels::gelu(xs)? {
+            return Ok(ys);
+        }
+    }
     xs.gelu()
 }
 

@@ -356,9 +356,9 @@ impl Rig3r {
         let meta = self.metadata.forward(&input.frames, &self.device)?;
         let tokens = (tokens + meta)?;
         let decoded = self.decoder.forward(&tokens, mode)?;
-        let (pointmap, confidence) = self.point_head.forward(&decoded.hooks)?;
-        let pose_raymap = self.pose_head.forward(&decoded.tokens)?;
-        let rig_raymap = self.rig_head.forward(&decoded.tokens)?;
+        let (pointmap, confidence) = self.point_head.forward(&decoded.hooks, mode)?;
+        let pose_raymap = self.pose_head.forward(&decoded.tokens, mode)?;
+        let rig_raymap = self.rig_head.forward(&decoded.tokens, mode)?;
         Ok(Prediction {
             pointmap,
             confidence,

@@ -70,7 +70,7 @@ impl Block {
 
     pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
         let xs = (xs + self.attn.forward(&self.norm1.forward(xs, mode)?, mode)?)?;
-        let mlp_out = self.mlp.forward(&self.norm2.forward(&xs, mode)?)?;
+        let mlp_out = self.mlp.forward(&self.norm2.forward(&xs, mode)?, mode)?;
         xs + mlp_out
     }
 }
