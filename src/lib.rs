@@ -8,5 +8,8 @@ pub mod eval;
 pub mod geometry;
 pub mod log;
 pub mod model;
+pub mod rig;
+pub mod stitch;
+pub mod out;
 pub mod synth;
 pub mod util;

@@ -22,14 +22,16 @@ pub enum MessageType {
     PointCloud,
 }
 
-fn foxglove_schema<T: Encode>() -> (String, Vec<u8>) {
+/// Name and bytes of a Foxglove message type's protobuf schema.
+pub fn foxglove_schema<T: Encode>() -> (String, Vec<u8>) {
     match T::get_schema() {
         Some(schema) => (schema.name, schema.data.to_vec()),
         None => (String::new(), Vec::new()),
     }
 }
 
-fn timestamp(ns: u64) -> Option<fg::Timestamp> {
+/// A Foxglove timestamp from nanoseconds since the epoch.
+pub fn timestamp(ns: u64) -> Option<fg::Timestamp> {
     Some(fg::Timestamp::new(
         (ns / 1_000_000_000) as u32,
         (ns % 1_000_000_000) as u32,
@@ -123,7 +125,13 @@ impl<W: Write + Seek> TypedWriter<W> {
             .add_channel(schema_id, topic, message_encoding, &BTreeMap::new())
     }
 
-    fn write(&mut self, channel_id: u16, log_time_ns: u64, data: &[u8]) -> mcap::McapResult<()> {
+    /// Write already-encoded bytes on a channel, with this writer's running sequence number.
+    pub fn write(
+        &mut self,
+        channel_id: u16,
+        log_time_ns: u64,
+        data: &[u8],
+    ) -> mcap::McapResult<()> {
         self.sequence = self.sequence.wrapping_add(1);
         let header = mcap::records::MessageHeader {
             channel_id,
