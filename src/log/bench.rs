@@ -1,5 +1,7 @@
 //! `rig3r bench demux`: demux + decode throughput beside bare JPEG decoding
 //! of the same images, measured in one run so the ratio is meaningful.
+//! The variants run interleaved, best of `repeat`, so machine load hits all
+//! of them alike.
 
 use std::fmt;
 use std::path::Path;
@@ -7,7 +9,7 @@ use std::time::Instant;
 
 use rayon::prelude::*;
 
-use super::messages::{self, ChannelKind};
+use super::messages::{self, ChannelKind, ImagePayload};
 use super::{pixels, LogError, LogReader};
 
 #[derive(Debug, Clone)]
@@ -21,7 +23,9 @@ pub struct DemuxBench {
     pub scan_s: f64,
     pub frames_s: f64,
     pub bare_decode_s: f64,
-    /// Peak resident memory after the demux runs (before the bare decode holds every JPEG).
+    /// Stream + decompress + unwrap image messages, no pixel decoding (one thread).
+    pub read_only_s: f64,
+    /// Peak resident memory after a first full demux, before the bare decode holds every JPEG.
     pub demux_peak_rss_mb: Option<f64>,
     pub threads: usize,
 }
@@ -40,43 +44,13 @@ pub fn peak_rss_mb() -> Option<f64> {
     Some(kb / 1024.0)
 }
 
-pub fn bench_demux(path: &Path, repeat: usize) -> Result<DemuxBench, LogError> {
-    let mut scan_s = f64::INFINITY;
-    let mut frames_s = f64::INFINITY;
-    let mut images = 0u64;
-    let mut reader = None;
-    for _ in 0..repeat {
-        let started = Instant::now();
-        let opened = LogReader::open(path)?;
-        scan_s = scan_s.min(started.elapsed().as_secs_f64());
-        opened.require_cameras()?;
-        let started = Instant::now();
-        let mut count = 0u64;
-        for frame in opened.frames()? {
-            if let Ok(frame) = frame {
-                // Touch the pixels so nothing is optimized away.
-                count += frame
-                    .image
-                    .as_raw()
-                    .first()
-                    .map(|&b| b as u64 & 0)
-                    .unwrap_or(0)
-                    + 1;
-            }
-        }
-        frames_s = frames_s.min(started.elapsed().as_secs_f64());
-        images = count;
-        reader = Some(opened);
-    }
-    let demux_peak_rss_mb = peak_rss_mb();
-    let Some(reader) = reader else {
-        return Err(LogError::NotMcap {
-            path: path.into(),
-            detail: "no benchmark run".into(),
-        });
-    };
+fn time<T>(f: impl FnOnce() -> T) -> (f64, T) {
+    let started = Instant::now();
+    let value = f();
+    (started.elapsed().as_secs_f64(), value)
+}
 
-    // The same compressed images, held in memory, decoded by the same thread pool.
+fn image_payloads(path: &Path) -> Result<Vec<ImagePayload>, LogError> {
     let (stream, _) = super::open_stream(path)?;
     let mut payloads = Vec::new();
     for message in stream.flatten() {
@@ -94,16 +68,45 @@ pub fn bench_demux(path: &Path, repeat: usize) -> Result<DemuxBench, LogError> {
             }
         }
     }
+    Ok(payloads)
+}
+
+fn demux_frames(reader: &LogReader) -> Result<u64, LogError> {
+    let mut count = 0;
+    for frame in reader.frames()?.flatten() {
+        std::hint::black_box(frame.image.as_raw().first());
+        count += 1;
+    }
+    Ok(count)
+}
+
+pub fn bench_demux(path: &Path, repeat: usize) -> Result<DemuxBench, LogError> {
+    let reader = LogReader::open(path)?;
+    reader.require_cameras()?;
+    let images = demux_frames(&reader)?;
+    let demux_peak_rss_mb = peak_rss_mb();
+
+    let payloads = image_payloads(path)?;
     let compressed_bytes = payloads.iter().map(|p| p.data.len() as u64).sum();
-    let mut bare_decode_s = f64::INFINITY;
+    let (mut scan_s, mut frames_s, mut bare_decode_s, mut read_only_s) =
+        (f64::INFINITY, f64::INFINITY, f64::INFINITY, f64::INFINITY);
     for _ in 0..repeat {
-        let started = Instant::now();
-        let decoded: usize = payloads
-            .par_iter()
-            .map(|p| pixels::decode_rgb(p).map(|_| 1).unwrap_or(0))
-            .sum();
-        bare_decode_s = bare_decode_s.min(started.elapsed().as_secs_f64());
-        images = images.max(decoded as u64);
+        let (s, decoded) = time(|| {
+            payloads
+                .par_iter()
+                .filter(|p| pixels::decode_rgb(p).is_ok())
+                .count()
+        });
+        bare_decode_s = bare_decode_s.min(s);
+        std::hint::black_box(decoded);
+        let (s, unwrapped) = time(|| image_payloads(path));
+        read_only_s = read_only_s.min(s);
+        std::hint::black_box(unwrapped?.len());
+        let (s, opened) = time(|| LogReader::open(path));
+        scan_s = scan_s.min(s);
+        let (s, count) = time(|| demux_frames(&opened?));
+        frames_s = frames_s.min(s);
+        std::hint::black_box(count?);
     }
     Ok(DemuxBench {
         path: path.display().to_string(),
@@ -114,6 +117,7 @@ pub fn bench_demux(path: &Path, repeat: usize) -> Result<DemuxBench, LogError> {
         scan_s,
         frames_s,
         bare_decode_s,
+        read_only_s,
         demux_peak_rss_mb,
         threads: rayon::current_num_threads(),
     })
@@ -124,7 +128,7 @@ impl fmt::Display for DemuxBench {
         let row = |f: &mut fmt::Formatter<'_>, name: &str, s: f64| {
             writeln!(
                 f,
-                "  {name:<28} {:>8.3} s {:>9.1} images/s {:>8.1} MB/s (file) {:>8.1} MB/s (JPEG)",
+                "  {name:<30} {:>8.4} s {:>9.0} images/s {:>8.1} MB/s (file) {:>8.1} MB/s (JPEG)",
                 s,
                 self.images as f64 / s,
                 self.file_bytes as f64 / 1e6 / s,
@@ -133,7 +137,7 @@ impl fmt::Display for DemuxBench {
         };
         writeln!(
             f,
-            "demux benchmark: {} ({:.1} MB, {} images, {:.1} MB of JPEG), best of {}, {} threads",
+            "demux benchmark: {} ({:.1} MB, {} images, {:.1} MB of JPEG), best of {} interleaved runs, {} threads",
             self.path,
             self.file_bytes as f64 / 1e6,
             self.images,
@@ -141,13 +145,20 @@ impl fmt::Display for DemuxBench {
             self.repeat,
             self.threads
         )?;
-        row(f, "bare JPEG decode", self.bare_decode_s)?;
+        row(f, "bare JPEG decode (in memory)", self.bare_decode_s)?;
+        row(f, "MCAP read + unwrap, no pixels", self.read_only_s)?;
         row(f, "demux frames pass", self.frames_s)?;
-        row(f, "demux scan + frames", self.demux_s())?;
-        writeln!(f, "  MCAP layer overhead over bare decode: frames pass {:+.1}%, scan + frames {:+.1}% (target < 10%)", (self.frames_s / self.bare_decode_s - 1.0) * 100.0, (self.demux_s() / self.bare_decode_s - 1.0) * 100.0)?;
+        row(f, "demux scan + frames pass", self.demux_s())?;
+        writeln!(
+            f,
+            "  ratios to bare decode: MCAP layer alone {:.3}, frames pass {:.3}, scan + frames {:.3} (target: MCAP layer < 10% over bare decode)",
+            self.read_only_s / self.bare_decode_s,
+            self.frames_s / self.bare_decode_s,
+            self.demux_s() / self.bare_decode_s
+        )?;
         match self.demux_peak_rss_mb {
-            Some(mb) => writeln!(f, "  peak RSS during demux: {mb:.1} MB (compare across log lengths: it must stay flat)"),
-            None => writeln!(f, "  peak RSS during demux: unavailable on this OS"),
+            Some(mb) => writeln!(f, "  peak RSS after a full demux: {mb:.1} MB (compare across log lengths: it must stay flat)"),
+            None => writeln!(f, "  peak RSS: unavailable on this OS"),
         }
     }
 }

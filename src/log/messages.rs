@@ -355,3 +355,86 @@ pub fn decode_point_cloud(enc: WireEncoding, bytes: &[u8]) -> Result<PointCloudI
         }
     }
 }
+
+/// The stamp and frame_id fields of the Foxglove image messages (tags as in their schemas);
+/// prost skips the pixel bytes instead of copying them.
+#[derive(Clone, PartialEq, prost::Message)]
+struct CompressedImageHeader {
+    #[prost(message, optional, tag = "1")]
+    timestamp: Option<foxglove::messages::Timestamp>,
+    #[prost(string, tag = "4")]
+    frame_id: String,
+}
+
+#[derive(Clone, PartialEq, prost::Message)]
+struct RawImageHeader {
+    #[prost(message, optional, tag = "1")]
+    timestamp: Option<foxglove::messages::Timestamp>,
+    #[prost(string, tag = "7")]
+    frame_id: String,
+}
+
+#[derive(serde::Deserialize)]
+struct CdrHeaderOnly {
+    header: ros2::Header,
+}
+
+/// Stamp (ns, 0 when absent) and frame_id of an image message, without copying its pixels.
+pub fn decode_image_header(
+    kind: ChannelKind,
+    enc: WireEncoding,
+    bytes: &[u8],
+) -> Result<(u64, String), String> {
+    match (kind, enc) {
+        (ChannelKind::CompressedImage, WireEncoding::Protobuf) => {
+            let m = CompressedImageHeader::decode(bytes).map_err(|e| e.to_string())?;
+            Ok((
+                m.timestamp.map(|t| t.total_nanos()).unwrap_or(0),
+                m.frame_id,
+            ))
+        }
+        (ChannelKind::RawImage, WireEncoding::Protobuf) => {
+            let m = RawImageHeader::decode(bytes).map_err(|e| e.to_string())?;
+            Ok((
+                m.timestamp.map(|t| t.total_nanos()).unwrap_or(0),
+                m.frame_id,
+            ))
+        }
+        (ChannelKind::CompressedImage | ChannelKind::RawImage, WireEncoding::Cdr) => {
+            let m: CdrHeaderOnly = ros2::decode(bytes)?;
+            Ok((m.header.stamp.to_ns(), m.header.frame_id))
+        }
+        _ => Err(format!("not an image channel ({kind:?})")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn header_only_decode_matches_full_decode() {
+        let image = foxglove::messages::CompressedImage {
+            timestamp: Some(foxglove::messages::Timestamp::new(12, 34)),
+            frame_id: "cam_front".into(),
+            data: vec![1u8; 1000].into(),
+            format: "jpeg".into(),
+        };
+        let bytes = image.encode_to_vec();
+        let (stamp, frame_id) =
+            decode_image_header(ChannelKind::CompressedImage, WireEncoding::Protobuf, &bytes)
+                .unwrap();
+        assert_eq!((stamp, frame_id.as_str()), (12_000_000_034, "cam_front"));
+        let cdr = ros2::encode(&ros2::CompressedImage {
+            header: ros2::Header {
+                stamp: ros2::Time { sec: 5, nanosec: 6 },
+                frame_id: "f".into(),
+            },
+            format: "jpeg".into(),
+            data: vec![0; 50],
+        });
+        let (stamp, frame_id) =
+            decode_image_header(ChannelKind::CompressedImage, WireEncoding::Cdr, &cdr).unwrap();
+        assert_eq!((stamp, frame_id.as_str()), (5_000_000_006, "f"));
+    }
+}

@@ -30,7 +30,7 @@ use serde::Serialize;
 use crate::camera::Intrinsics;
 pub use messages::{ChannelKind, WireEncoding};
 use messages::{ImagePayload, StampedTransform};
-pub use transforms::{TimedPose, TransformTree};
+pub use transforms::{interpolate_pose, TimedPose, TransformTree};
 
 /// Errors that stop a log from being read at all.
 #[derive(Debug, thiserror::Error)]
@@ -370,20 +370,7 @@ impl LogReader {
     /// as `Err` and the stream goes on.
     pub fn frames(&self) -> Result<FrameIter, LogError> {
         let (stream, _) = open_stream(&self.info.path)?;
-        Ok(FrameIter {
-            path: self.info.path.clone(),
-            stream: Some(stream),
-            cameras: self
-                .info
-                .cameras
-                .iter()
-                .map(|c| (c.topic.clone(), (c.width, c.height)))
-                .collect(),
-            channel_camera: HashMap::new(),
-            counters: HashMap::new(),
-            ready: VecDeque::new(),
-            batch: rayon::current_num_threads().max(1) * 4,
-        })
+        Ok(FrameIter::new(&self.info.path, stream, &self.info.cameras))
     }
 
     /// Read all points of every ground-truth point cloud, each in its own frame_id.
@@ -496,9 +483,17 @@ impl ScanState {
         let schema_name = info.schema_name.clone();
         let result = match kind {
             ChannelKind::CompressedImage | ChannelKind::RawImage => {
-                messages::decode_image(kind, wire, &message.data).map(|payload| {
-                    self.scan_image(channel.id, &channel.topic, message.log_time, payload)
-                })
+                // Only the first image of a camera is unwrapped whole (for its size); the rest
+                // need just their header, which spares copying every image's bytes.
+                if self.camera_of_channel.contains_key(&channel.id) {
+                    messages::decode_image_header(kind, wire, &message.data).map(|(stamp_ns, _)| {
+                        self.add_frame_time(channel.id, message.log_time, stamp_ns)
+                    })
+                } else {
+                    messages::decode_image(kind, wire, &message.data).map(|payload| {
+                        self.add_camera(channel.id, &channel.topic, message.log_time, payload)
+                    })
+                }
             }
             ChannelKind::Calibration => {
                 messages::decode_calibration(wire, &message.data).map(|c| {
@@ -561,44 +556,36 @@ impl ScanState {
         }
     }
 
-    fn scan_image(&mut self, channel_id: u16, topic: &str, log_time: u64, payload: ImagePayload) {
-        let camera = match self.camera_of_channel.get(&channel_id) {
-            Some(&camera) => camera,
-            None => {
-                let (width, height) = pixels::peek_size(&payload).unwrap_or((0, 0));
-                self.cameras.push(CameraStream {
-                    name: camera_name(topic),
-                    topic: topic.to_string(),
-                    frame_id: payload.frame_id.clone(),
-                    frame_count: 0,
-                    timestamps_ns: Vec::new(),
-                    width,
-                    height,
-                    intrinsics: None,
-                    calibration_topic: None,
-                    calibration_changes: false,
-                    base_frame: None,
-                    base_from_cam: None,
-                });
-                self.camera_of_channel
-                    .insert(channel_id, self.cameras.len() - 1);
-                self.cameras.len() - 1
-            }
+    fn add_camera(&mut self, channel_id: u16, topic: &str, log_time: u64, payload: ImagePayload) {
+        let (width, height) = pixels::peek_size(&payload).unwrap_or((0, 0));
+        self.cameras.push(CameraStream {
+            name: camera_name(topic),
+            topic: topic.to_string(),
+            frame_id: payload.frame_id.clone(),
+            frame_count: 0,
+            timestamps_ns: Vec::new(),
+            width,
+            height,
+            intrinsics: None,
+            calibration_topic: None,
+            calibration_changes: false,
+            base_frame: None,
+            base_from_cam: None,
+        });
+        self.camera_of_channel
+            .insert(channel_id, self.cameras.len() - 1);
+        self.add_frame_time(channel_id, log_time, payload.stamp_ns);
+    }
+
+    fn add_frame_time(&mut self, channel_id: u16, log_time: u64, stamp_ns: u64) {
+        let Some(&camera) = self.camera_of_channel.get(&channel_id) else {
+            return;
         };
         let stream = &mut self.cameras[camera];
-        if stream.width == 0 {
-            // The first image could not be sized; take the first one that can.
-            if let Some((w, h)) = pixels::peek_size(&payload) {
-                stream.width = w;
-                stream.height = h;
-            }
-        }
         stream.frame_count += 1;
-        stream.timestamps_ns.push(if payload.stamp_ns == 0 {
-            log_time
-        } else {
-            payload.stamp_ns
-        });
+        stream
+            .timestamps_ns
+            .push(if stamp_ns == 0 { log_time } else { stamp_ns });
     }
 
     fn finish(mut self, path: &Path, file_bytes: u64, has_summary: bool) -> LogInfo {
@@ -691,15 +678,17 @@ impl ScanState {
 }
 
 /// Streams decoded frames; see `LogReader::frames`.
+///
+/// A reader thread walks the MCAP stream and unwraps image messages into
+/// batches while the rayon pool decodes the previous batch, so reading and
+/// decompression overlap pixel decoding. At most two batches wait in the
+/// channel, which bounds memory.
 pub struct FrameIter {
     path: PathBuf,
-    stream: Option<Stream>,
-    /// topic → (expected width, height) in the order of `LogInfo::cameras`.
-    cameras: Vec<(String, (u32, u32))>,
-    channel_camera: HashMap<u16, Option<(usize, ChannelKind, WireEncoding)>>,
-    counters: HashMap<u16, u64>,
+    /// (expected width, height) per camera, in the order of `LogInfo::cameras`.
+    sizes: Vec<(u32, u32)>,
+    batches: std::sync::mpsc::Receiver<Vec<Pending>>,
     ready: VecDeque<Result<Frame, FrameError>>,
-    batch: usize,
 }
 
 struct Pending {
@@ -710,59 +699,79 @@ struct Pending {
     payload: Result<ImagePayload, String>,
 }
 
-impl FrameIter {
-    fn fill(&mut self) {
-        let Some(stream) = self.stream.as_mut() else {
-            return;
+/// The reader thread's loop: route image messages to cameras and send them in batches.
+fn read_batches(
+    mut stream: Stream,
+    topics: Vec<String>,
+    batch: usize,
+    sender: std::sync::mpsc::SyncSender<Vec<Pending>>,
+) {
+    let mut routes: HashMap<u16, Option<(usize, ChannelKind, WireEncoding)>> = HashMap::new();
+    let mut counters: HashMap<u16, u64> = HashMap::new();
+    let mut pending: Vec<Pending> = Vec::with_capacity(batch);
+    // The scan already warned about damage; the frame stream just ends at the first error.
+    while let Some(Ok(message)) = stream.next() {
+        let channel = &message.channel;
+        let route = *routes.entry(channel.id).or_insert_with(|| {
+            let schema = channel
+                .schema
+                .as_ref()
+                .map(|s| s.name.as_str())
+                .unwrap_or("");
+            match messages::classify(&channel.message_encoding, schema) {
+                (kind @ (ChannelKind::CompressedImage | ChannelKind::RawImage), Some(wire)) => {
+                    topics
+                        .iter()
+                        .position(|topic| topic == &channel.topic)
+                        .map(|camera| (camera, kind, wire))
+                }
+                _ => None,
+            }
+        });
+        let Some((camera, kind, wire)) = route else {
+            continue;
         };
-        let mut pending: Vec<Pending> = Vec::with_capacity(self.batch);
-        while pending.len() < self.batch {
-            let message = match stream.next() {
-                None => {
-                    self.stream = None;
-                    break;
-                }
-                // The scan already warned about damage; the frame stream just ends there.
-                Some(Err(_)) => {
-                    self.stream = None;
-                    break;
-                }
-                Some(Ok(message)) => message,
-            };
-            let channel = &message.channel;
-            let route = *self.channel_camera.entry(channel.id).or_insert_with(|| {
-                let schema = channel
-                    .schema
-                    .as_ref()
-                    .map(|s| s.name.as_str())
-                    .unwrap_or("");
-                match messages::classify(&channel.message_encoding, schema) {
-                    (kind @ (ChannelKind::CompressedImage | ChannelKind::RawImage), Some(wire)) => {
-                        self.cameras
-                            .iter()
-                            .position(|(topic, _)| topic == &channel.topic)
-                            .map(|camera| (camera, kind, wire))
-                    }
-                    _ => None,
-                }
-            });
-            let Some((camera, kind, wire)) = route else {
-                continue;
-            };
-            let counter = self.counters.entry(channel.id).or_insert(0);
-            let index = *counter;
-            *counter += 1;
-            pending.push(Pending {
-                camera,
-                topic: channel.topic.clone(),
-                index,
-                log_time_ns: message.log_time,
-                payload: messages::decode_image(kind, wire, &message.data),
-            });
+        let counter = counters.entry(channel.id).or_insert(0);
+        let index = *counter;
+        *counter += 1;
+        pending.push(Pending {
+            camera,
+            topic: channel.topic.clone(),
+            index,
+            log_time_ns: message.log_time,
+            payload: messages::decode_image(kind, wire, &message.data),
+        });
+        if pending.len() == batch {
+            let full = std::mem::replace(&mut pending, Vec::with_capacity(batch));
+            if sender.send(full).is_err() {
+                // The consumer stopped listening: stop reading.
+                return;
+            }
         }
+    }
+    if !pending.is_empty() {
+        let _ = sender.send(pending);
+    }
+}
+
+impl FrameIter {
+    fn new(path: &Path, stream: Stream, cameras: &[CameraStream]) -> FrameIter {
+        let topics: Vec<String> = cameras.iter().map(|c| c.topic.clone()).collect();
+        let batch = rayon::current_num_threads().max(1) * 4;
+        let (sender, batches) = std::sync::mpsc::sync_channel(2);
+        std::thread::spawn(move || read_batches(stream, topics, batch, sender));
+        FrameIter {
+            path: path.to_path_buf(),
+            sizes: cameras.iter().map(|c| (c.width, c.height)).collect(),
+            batches,
+            ready: VecDeque::new(),
+        }
+    }
+
+    fn decode(&self, pending: Vec<Pending>) -> Vec<Result<Frame, FrameError>> {
         let path = &self.path;
-        let cameras = &self.cameras;
-        let decoded: Vec<Result<Frame, FrameError>> = pending
+        let sizes = &self.sizes;
+        pending
             .into_par_iter()
             .map(|p| {
                 let error = |what: String| FrameError {
@@ -777,7 +786,7 @@ impl FrameIter {
                     .as_ref()
                     .map_err(|e| error(format!("cannot decode message: {e}")))?;
                 let image = pixels::decode_rgb(payload).map_err(error)?;
-                let expected = cameras[p.camera].1;
+                let expected = sizes[p.camera];
                 if expected != (0, 0) && image.dimensions() != expected {
                     return Err(error(format!(
                         "image is {}x{} but this channel's images are {}x{}; frame skipped",
@@ -800,8 +809,7 @@ impl FrameIter {
                     image,
                 })
             })
-            .collect();
-        self.ready.extend(decoded);
+            .collect()
     }
 }
 
@@ -810,7 +818,9 @@ impl Iterator for FrameIter {
 
     fn next(&mut self) -> Option<Self::Item> {
         if self.ready.is_empty() {
-            self.fill();
+            let pending = self.batches.recv().ok()?;
+            let decoded = self.decode(pending);
+            self.ready.extend(decoded);
         }
         self.ready.pop_front()
     }

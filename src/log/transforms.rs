@@ -158,3 +158,47 @@ mod tests {
         assert!(tree.dynamic_parent("cam").is_none());
     }
 }
+
+/// Pose at time `t_ns` from time-ordered samples: exact at a sample, linear in position and
+/// spherical-linear in rotation between samples, None outside the sampled span.
+pub fn interpolate_pose(samples: &[TimedPose], t_ns: u64) -> Option<Isometry3<f64>> {
+    let i = samples.partition_point(|s| s.timestamp_ns < t_ns);
+    let after = samples.get(i)?;
+    if after.timestamp_ns == t_ns {
+        return Some(after.pose);
+    }
+    let before = samples.get(i.checked_sub(1)?)?;
+    let span = (after.timestamp_ns - before.timestamp_ns) as f64;
+    let w = (t_ns - before.timestamp_ns) as f64 / span;
+    let translation = before
+        .pose
+        .translation
+        .vector
+        .lerp(&after.pose.translation.vector, w);
+    let rotation = before.pose.rotation.slerp(&after.pose.rotation, w);
+    Some(Isometry3::from_parts(translation.into(), rotation))
+}
+
+#[cfg(test)]
+mod interpolation_tests {
+    use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn interpolates_between_and_is_exact_at_samples() {
+        let at = |t: u64, x: f64, yaw: f64| TimedPose {
+            timestamp_ns: t,
+            pose: Isometry3::from_parts(
+                Translation3::new(x, 0.0, 0.0),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, yaw),
+            ),
+        };
+        let samples = [at(10, 0.0, 0.0), at(20, 2.0, 0.4)];
+        assert_eq!(interpolate_pose(&samples, 10), Some(samples[0].pose));
+        let mid = interpolate_pose(&samples, 15).unwrap();
+        assert!((mid.translation.x - 1.0).abs() < 1e-12);
+        assert!((mid.rotation.angle() - 0.2).abs() < 1e-12);
+        assert!(interpolate_pose(&samples, 5).is_none());
+        assert!(interpolate_pose(&samples, 25).is_none());
+    }
+}
