@@ -27,11 +27,25 @@ fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<
     f(&values[start..end]).map(Some)
 }
 
+/// Weight (c_out, c_in, 3, 3) -> (kh, kw, c_in, c_out): per kernel row a
+/// row-major (3*c_in x c_out) gemm operand.
+fn weight_by_kernel_row(weight: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
+    let mut out = vec![0f32; 9 * c_in * c_out];
+    for co in 0..c_out {
+        for c in 0..c_in {
+            for tap in 0..9 {
+                out[(tap * c_in + c) * c_out + co] = weight[(co * c_in + c) * 9 + tap];
+            }
+        }
+    }
+    out
+}
+
 /// Output of one frame: (c_out, h, w) values with bias added.
 #[allow(clippy::too_many_arguments)]
 fn conv_frame(
     input: &[f32],
-    weight: &[f32],
+    weight_rows: &[f32],
     bias: Option<&[f32]>,
     c_in: usize,
     c_out: usize,
@@ -58,37 +72,38 @@ fn conv_frame(
     let rows = (h - 1) * wp + w;
     let mut grid = vec![0f32; c_out * rows];
     for kh in 0..3 {
-        for kw in 0..3 {
-            let tap = kh * 3 + kw;
-            let offset = (kh * wp + kw) * c_in;
-            // SAFETY: lhs is `rows` x `c_in` at row stride c_in starting at
-            // `offset`; its last element (offset + rows*c_in - 1) is below
-            // (hp*wp + 2)*c_in since kh*wp + kw + rows <= hp*wp. rhs is the
-            // (c_in x c_out) tap of the (c_out, c_in, 3, 3) weight (strides 9
-            // and 9*c_in). dst is (rows x c_out) with column stride `rows`.
-            unsafe {
-                gemm::gemm(
-                    rows,
-                    c_out,
-                    c_in,
-                    grid.as_mut_ptr(),
-                    rows as isize,
-                    1,
-                    tap != 0,
-                    padded.as_ptr().add(offset),
-                    1,
-                    c_in as isize,
-                    weight.as_ptr().add(tap),
-                    (9 * c_in) as isize,
-                    9,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
-                    parallelism,
-                );
-            }
+        // The three taps of kernel row kh read adjacent pixels, so input row
+        // r + kh*wp holds their 3*c_in values contiguously: one gemm with
+        // K = 3*c_in over rows that overlap (row stride c_in).
+        let offset = kh * wp * c_in;
+        let rhs = &weight_rows[kh * 3 * c_in * c_out..(kh + 1) * 3 * c_in * c_out];
+        // SAFETY: lhs is `rows` x 3*c_in with row stride c_in from `offset`;
+        // its last element, offset + (rows-1)*c_in + 3*c_in - 1, is below
+        // (hp*wp + 2)*c_in since kh*wp + rows + 2 <= hp*wp + 2. rhs is the
+        // (3*c_in x c_out) row-major block of kernel row kh. dst is
+        // (rows x c_out) with column stride `rows`.
+        unsafe {
+            gemm::gemm(
+                rows,
+                c_out,
+                3 * c_in,
+                grid.as_mut_ptr(),
+                rows as isize,
+                1,
+                kh != 0,
+                padded.as_ptr().add(offset),
+                1,
+                c_in as isize,
+                rhs.as_ptr(),
+                1,
+                c_out as isize,
+                1.0,
+                1.0,
+                false,
+                false,
+                false,
+                parallelism,
+            );
         }
     }
     for co in 0..c_out {
@@ -119,6 +134,8 @@ pub fn conv3x3_same(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Resul
     };
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
+            let kernel = weight_by_kernel_row(kernel, c_in, c_out);
+            let kernel = kernel.as_slice();
             let mut out = vec![0f32; n * c_out * h * w];
             let frame_in = c_in * h * w;
             let frame_out = c_out * h * w;
@@ -140,6 +157,124 @@ pub fn conv3x3_same(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Resul
     })?;
     match computed.flatten() {
         Some(out) => Ok(Some(Tensor::from_vec(out, (n, c_out, h, w), &Device::Cpu)?)),
+        None => Ok(None),
+    }
+}
+
+/// 1×1 conv of (N, C_in, H, W) by (C_out, C_in, 1, 1) (+ bias) as one
+/// gemm per frame: (C_out x C_in) (C_in x H*W). `None` where not f32 CPU.
+pub fn conv1x1(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Option<Tensor>> {
+    let (n, c_in, h, w) = x.dims4()?;
+    let (c_out, _, _, _) = weight.dims4()?;
+    let x = x.contiguous()?;
+    let weight = weight.contiguous()?;
+    let bias_values: Option<Vec<f32>> = match bias {
+        Some(b) => Some(b.to_vec1::<f32>()?),
+        None => None,
+    };
+    let pixels = h * w;
+    let computed = with_cpu_slice(&x, |input| {
+        with_cpu_slice(&weight, |kernel| {
+            let mut out = vec![0f32; n * c_out * pixels];
+            let run = |o: &mut [f32], i: &[f32], parallelism: Parallelism| {
+                if let Some(b) = &bias_values {
+                    for (plane, &bias) in o.chunks_mut(pixels).zip(b) {
+                        plane.fill(bias);
+                    }
+                }
+                // SAFETY: dst (c_out x pixels) row-major in `o`, lhs the
+                // (c_out x c_in) row-major kernel, rhs (c_in x pixels) row-major
+                // in `i`; slices have exactly these sizes.
+                unsafe {
+                    gemm::gemm(
+                        c_out,
+                        pixels,
+                        c_in,
+                        o.as_mut_ptr(),
+                        1,
+                        pixels as isize,
+                        bias_values.is_some(),
+                        kernel.as_ptr(),
+                        1,
+                        c_in as isize,
+                        i.as_ptr(),
+                        1,
+                        pixels as isize,
+                        1.0,
+                        1.0,
+                        false,
+                        false,
+                        false,
+                        parallelism,
+                    );
+                }
+            };
+            let (frame_in, frame_out) = (c_in * pixels, c_out * pixels);
+            if n >= rayon::current_num_threads() {
+                out.par_chunks_mut(frame_out)
+                    .zip(input.par_chunks(frame_in))
+                    .for_each(|(o, i)| run(o, i, Parallelism::None));
+            } else {
+                for (o, i) in out.chunks_mut(frame_out).zip(input.chunks(frame_in)) {
+                    run(o, i, Parallelism::Rayon(0));
+                }
+            }
+            Ok(out)
+        })
+    })?;
+    match computed.flatten() {
+        Some(out) => Ok(Some(Tensor::from_vec(out, (n, c_out, h, w), &Device::Cpu)?)),
+        None => Ok(None),
+    }
+}
+
+/// Bilinear resize of (N, C, H, W) with align_corners = true, planes in
+/// parallel (candle's CPU kernel is single-threaded scalar code).
+pub fn resize_bilinear_align_corners(
+    x: &Tensor,
+    out_h: usize,
+    out_w: usize,
+) -> Result<Option<Tensor>> {
+    let (n, c, h, w) = x.dims4()?;
+    let x = x.contiguous()?;
+    // Source coordinate of each output index: i * (in - 1) / (out - 1).
+    let taps = |out_len: usize, in_len: usize| -> Vec<(usize, usize, f32)> {
+        (0..out_len)
+            .map(|i| {
+                let src = if out_len > 1 {
+                    i as f64 * (in_len - 1) as f64 / (out_len - 1) as f64
+                } else {
+                    0.0
+                };
+                let lo = (src.floor() as usize).min(in_len - 1);
+                let hi = (lo + 1).min(in_len - 1);
+                (lo, hi, (src - lo as f64) as f32)
+            })
+            .collect()
+    };
+    let (rows, cols) = (taps(out_h, h), taps(out_w, w));
+    let computed = with_cpu_slice(&x, |input| {
+        let mut out = vec![0f32; n * c * out_h * out_w];
+        out.par_chunks_mut(out_h * out_w)
+            .zip(input.par_chunks(h * w))
+            .for_each(|(o, plane)| {
+                for (o_row, &(y0, y1, wy)) in o.chunks_mut(out_w).zip(&rows) {
+                    let (r0, r1) = (&plane[y0 * w..(y0 + 1) * w], &plane[y1 * w..(y1 + 1) * w]);
+                    for (o, &(x0, x1, wx)) in o_row.iter_mut().zip(&cols) {
+                        let top = r0[x0] + (r0[x1] - r0[x0]) * wx;
+                        let bottom = r1[x0] + (r1[x1] - r1[x0]) * wx;
+                        *o = top + (bottom - top) * wy;
+                    }
+                }
+            });
+        Ok(out)
+    })?;
+    match computed {
+        Some(out) => Ok(Some(Tensor::from_vec(
+            out,
+            (n, c, out_h, out_w),
+            &Device::Cpu,
+        )?)),
         None => Ok(None),
     }
 }
@@ -175,6 +310,31 @@ mod tests {
                 .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
                 .expect("diff");
             assert!(diff < 1e-4, "({n},{c_in},{c_out},{h},{w}): {diff}");
+
+            let k1 =
+                Tensor::from_vec(values(c_out * c_in, 4), (c_out, c_in, 1, 1), &dev).expect("k1");
+            let expected = x
+                .conv2d(&k1, 0, 1, 1, 1)
+                .and_then(|y| y.broadcast_add(&b.reshape((1, c_out, 1, 1))?))
+                .expect("candle 1x1");
+            let got = conv1x1(&x, &k1, Some(&b))
+                .expect("conv1x1")
+                .expect("cpu f32");
+            let diff = (expected - got)
+                .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+                .expect("diff");
+            assert!(diff < 1e-4, "1x1 ({n},{c_in},{c_out},{h},{w}): {diff}");
+
+            let expected = x
+                .upsample_bilinear2d(2 * h + 1, 3 * w, true)
+                .expect("candle resize");
+            let got = resize_bilinear_align_corners(&x, 2 * h + 1, 3 * w)
+                .expect("resize")
+                .expect("cpu f32");
+            let diff = (expected - got)
+                .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+                .expect("diff");
+            assert!(diff < 1e-5, "resize ({n},{c_in},{h},{w}): {diff}");
         }
     }
 }

@@ -38,16 +38,16 @@ fn fast_exp(x: f32) -> f32 {
 }
 
 #[inline(always)]
-fn softmax_row_body(row: &[f32], out: &mut [f32]) {
+fn softmax_row_body(row: &mut [f32]) {
     // Max with 16 independent lanes so the loop vectorizes.
     let mut lanes = [f32::NEG_INFINITY; 16];
-    let chunks = row.chunks_exact(16);
-    let tail = chunks.remainder();
-    for chunk in chunks {
-        for (m, &v) in lanes.iter_mut().zip(chunk) {
+    let mut chunks = row.chunks_exact_mut(16);
+    for chunk in &mut chunks {
+        for (m, &v) in lanes.iter_mut().zip(chunk.iter()) {
             *m = if v > *m { v } else { *m };
         }
     }
+    let tail = chunks.into_remainder();
     let mut max = tail
         .iter()
         .fold(f32::NEG_INFINITY, |m, &v| if v > m { v } else { m });
@@ -55,23 +55,21 @@ fn softmax_row_body(row: &[f32], out: &mut [f32]) {
         max = if m > max { m } else { max };
     }
     let mut sums = [0f32; 16];
-    let mut out_chunks = out.chunks_exact_mut(16);
-    for (o, chunk) in (&mut out_chunks).zip(row.chunks_exact(16)) {
-        for ((o, &v), s) in o.iter_mut().zip(chunk).zip(sums.iter_mut()) {
-            let e = fast_exp(v - max);
-            *o = e;
-            *s += e;
+    let mut chunks = row.chunks_exact_mut(16);
+    for chunk in &mut chunks {
+        for (v, s) in chunk.iter_mut().zip(sums.iter_mut()) {
+            *v = fast_exp(*v - max);
+            *s += *v;
         }
     }
     let mut sum: f32 = sums.iter().sum();
-    for (o, &v) in out_chunks.into_remainder().iter_mut().zip(tail) {
-        let e = fast_exp(v - max);
-        *o = e;
-        sum += e;
+    for v in chunks.into_remainder() {
+        *v = fast_exp(*v - max);
+        sum += *v;
     }
     let inv = 1.0 / sum;
-    for o in out.iter_mut() {
-        *o *= inv;
+    for v in row.iter_mut() {
+        *v *= inv;
     }
 }
 
@@ -88,34 +86,34 @@ fn gelu_body(input: &[f32], out: &mut [f32]) {
 
 /// Instantiates `body` for AVX-512 and AVX2 and picks one at run time.
 macro_rules! dispatch {
-    ($name:ident, $body:ident) => {
-        fn $name(input: &[f32], out: &mut [f32]) {
+    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
+        fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx2,fma")]
-                unsafe fn avx512(input: &[f32], out: &mut [f32]) {
-                    $body(input, out)
+                unsafe fn avx512($($arg: $ty),*) {
+                    $body($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2(input: &[f32], out: &mut [f32]) {
-                    $body(input, out)
+                unsafe fn avx2($($arg: $ty),*) {
+                    $body($($arg),*)
                 }
                 if is_x86_feature_detected!("avx512f") {
                     // SAFETY: the CPU supports the enabled features (checked above).
-                    return unsafe { avx512(input, out) };
+                    return unsafe { avx512($($arg),*) };
                 }
                 if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
                     // SAFETY: as above.
-                    return unsafe { avx2(input, out) };
+                    return unsafe { avx2($($arg),*) };
                 }
             }
-            $body(input, out)
+            $body($($arg),*)
         }
     };
 }
 
-dispatch!(softmax_row, softmax_row_body);
-dispatch!(gelu_slice, gelu_body);
+dispatch!(softmax_row, softmax_row_body, (row: &mut [f32]));
+dispatch!(gelu_slice, gelu_body, (input: &[f32], out: &mut [f32]));
 
 /// Contiguous f32 values of a CPU storage, or an error.
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -138,16 +136,11 @@ impl CustomOp1 for SoftmaxLastDim {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let input = contiguous_f32(storage, layout, self.name())?;
         let row_len = layout.dims().last().copied().unwrap_or(1).max(1);
-        let mut out = vec![0f32; input.len()];
+        let mut out = input.to_vec();
         // Rows in parallel, a few hundred at a time to amortize scheduling.
         let rows_per_task = (16_384 / row_len).max(1);
         out.par_chunks_mut(row_len * rows_per_task)
-            .zip(input.par_chunks(row_len * rows_per_task))
-            .for_each(|(o, i)| {
-                for (o, i) in o.chunks_mut(row_len).zip(i.chunks(row_len)) {
-                    softmax_row(i, o);
-                }
-            });
+            .for_each(|rows| rows.chunks_mut(row_len).for_each(softmax_row));
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
@@ -190,6 +183,303 @@ pub fn gelu(xs: &Tensor) -> Result<Option<Tensor>> {
     xs.contiguous()?.apply_op1_no_bwd(&Gelu).map(Some)
 }
 
+/// Raw output pointer shared by attention tasks that write disjoint parts.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+// SAFETY: each task writes a distinct (batch, head, query block) region.
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+/// Queries per attention task: the (block x T) score buffer stays in L2.
+const QUERY_BLOCK: usize = 128;
+
+/// Multi-head self-attention straight from the fused qkv projection.
+///
+/// `qkv`: (B, T, 3*D) with per token `[q | k | v]`, each `heads` × `head_dim`
+/// (the layout of `reshape(B, T, 3, heads, head_dim)`). Returns (B, T, D),
+/// heads concatenated. Per (batch, head, query block) it computes the score
+/// block with one gemm (strided views of qkv, no copies), a softmax in
+/// place, and one gemm into the output, so the (heads, T, T) score tensor is
+/// never materialized. `None` where the CPU kernel does not apply.
+pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> {
+    if !applies(qkv) {
+        return Ok(None);
+    }
+    let (batch, tokens, three_dim) = qkv.dims3()?;
+    let dim = three_dim / 3;
+    let head_dim = dim / heads;
+    let qkv = qkv.contiguous()?;
+    let (storage, layout) = qkv.storage_and_layout();
+    let candle_core::Storage::Cpu(cpu) = &*storage else {
+        return Ok(None);
+    };
+    let input = contiguous_f32(cpu, layout, "rig3r-attention")?;
+    let mut out = vec![0f32; batch * tokens * dim];
+    let out_ptr = OutPtr(out.as_mut_ptr());
+    let block = QUERY_BLOCK.min(tokens);
+    let blocks = tokens.div_ceil(block);
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    let row = three_dim as isize;
+    (0..batch * heads * blocks).into_par_iter().for_each_init(
+        || vec![0f32; block * tokens],
+        |scores, task| {
+            let (bh, qb) = (task / blocks, task % blocks);
+            let (b, h) = (bh / heads, bh % heads);
+            let t0 = qb * block;
+            let rows = block.min(tokens - t0);
+            let base = b * tokens * three_dim + h * head_dim;
+            let q = &input[base + t0 * three_dim..];
+            let k = &input[base + dim..];
+            let v = &input[base + 2 * dim..];
+            let out_ptr = out_ptr;
+            // SAFETY: q/k/v are strided views inside `input`: the last element
+            // read is at row (tokens - 1) * 3D + head_dim - 1 past each start,
+            // within the (B, T, 3D) buffer. `scores` holds rows x tokens. The
+            // output region (rows of b, t0.., columns h*head_dim..+head_dim)
+            // belongs to this task only.
+            unsafe {
+                // scores = scale * Q_block K^T: (rows x head_dim) (head_dim x T)
+                gemm::gemm(
+                    rows,
+                    tokens,
+                    head_dim,
+                    scores.as_mut_ptr(),
+                    1,
+                    tokens as isize,
+                    false,
+                    q.as_ptr(),
+                    1,
+                    row,
+                    k.as_ptr(),
+                    row,
+                    1,
+                    0.0,
+                    scale,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+                for score_row in scores[..rows * tokens].chunks_mut(tokens) {
+                    softmax_row(score_row);
+                }
+                // out_block = P V: (rows x T) (T x head_dim)
+                let dst = out_ptr.0.add((b * tokens + t0) * dim + h * head_dim);
+                gemm::gemm(
+                    rows,
+                    head_dim,
+                    tokens,
+                    dst,
+                    1,
+                    dim as isize,
+                    false,
+                    scores.as_ptr(),
+                    1,
+                    tokens as isize,
+                    v.as_ptr(),
+                    1,
+                    row,
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    gemm::Parallelism::None,
+                );
+            }
+        },
+    );
+    drop(storage);
+    Ok(Some(Tensor::from_vec(
+        out,
+        (batch, tokens, dim),
+        qkv.device(),
+    )?))
+}
+
+/// A read guard on a contiguous f32 CPU tensor's values.
+pub struct CpuView<'a> {
+    guard: candle_core::StorageRef<'a>,
+    start: usize,
+    end: usize,
+}
+
+impl CpuView<'_> {
+    pub fn values(&self) -> &[f32] {
+        match &*self.guard {
+            candle_core::Storage::Cpu(CpuStorage::F32(v)) => &v[self.start..self.end],
+            // `cpu_view` only builds views of f32 CPU storage.
+            _ => &[],
+        }
+    }
+}
+
+/// A view of `t`'s values if it is a contiguous f32 CPU tensor.
+pub fn cpu_view(t: &Tensor) -> Option<CpuView<'_>> {
+    if !applies(t) {
+        return None;
+    }
+    let (guard, layout) = t.storage_and_layout();
+    let (start, end) = layout.contiguous_offsets()?;
+    if !matches!(&*guard, candle_core::Storage::Cpu(CpuStorage::F32(_))) {
+        return None;
+    }
+    Some(CpuView { guard, start, end })
+}
+
+/// `x W^T + b (+ residual)`, then optionally GELU, on f32 CPU tensors.
+/// `x`: (.., in), `weight`: (out, in), `bias`: (out), `residual`: (.., out).
+/// The output buffer starts as `residual + bias`, and one accumulating gemm
+/// adds the product: no separate bias or residual pass, no zeroed matmul
+/// output. `None` where the CPU kernel does not apply.
+pub fn linear(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    residual: Option<&Tensor>,
+    apply_gelu: bool,
+) -> Result<Option<Tensor>> {
+    let (out_dim, in_dim) = weight.dims2()?;
+    let mut dims = x.dims().to_vec();
+    let rows = x.elem_count() / in_dim.max(1);
+    if let Some(last) = dims.last_mut() {
+        *last = out_dim;
+    }
+    let x = x.contiguous()?;
+    let residual = match residual {
+        Some(r) => Some(r.contiguous()?),
+        None => None,
+    };
+    let (Some(xv), Some(wv), Some(bv)) = (cpu_view(&x), cpu_view(weight), cpu_view(bias)) else {
+        return Ok(None);
+    };
+    let rv = match &residual {
+        Some(r) => match cpu_view(r) {
+            Some(view) => Some(view),
+            None => return Ok(None),
+        },
+        None => None,
+    };
+    let (xs, ws, bs) = (xv.values(), wv.values(), bv.values());
+    if xs.len() != rows * in_dim || ws.len() != out_dim * in_dim || bs.len() != out_dim {
+        candle_core::bail!("linear: shapes do not match the weight ({out_dim}, {in_dim})");
+    }
+    let mut out = vec![0f32; rows * out_dim];
+    let rows_per_task = (16_384 / out_dim.max(1)).max(1);
+    let chunk = rows_per_task * out_dim;
+    match &rv {
+        Some(rv) => {
+            let rs = rv.values();
+            if rs.len() != out.len() {
+                candle_core::bail!(
+                    "linear: residual has {} values, expected {}",
+                    rs.len(),
+                    out.len()
+                );
+            }
+            out.par_chunks_mut(chunk)
+                .zip(rs.par_chunks(chunk))
+                .for_each(|(o, r)| {
+                    for (o_row, r_row) in o.chunks_mut(out_dim).zip(r.chunks(out_dim)) {
+                        for ((o, &r), &b) in o_row.iter_mut().zip(r_row).zip(bs) {
+                            *o = r + b;
+                        }
+                    }
+                });
+        }
+        None => out.par_chunks_mut(chunk).for_each(|o| {
+            for o_row in o.chunks_mut(out_dim) {
+                o_row.copy_from_slice(bs);
+            }
+        }),
+    }
+    // SAFETY: dst is rows x out_dim row-major (`out`), lhs rows x in_dim
+    // row-major (`xs`), rhs = W^T with W (out_dim, in_dim) row-major; lengths
+    // checked above.
+    unsafe {
+        gemm::gemm(
+            rows,
+            out_dim,
+            in_dim,
+            out.as_mut_ptr(),
+            1,
+            out_dim as isize,
+            true,
+            xs.as_ptr(),
+            1,
+            in_dim as isize,
+            ws.as_ptr(),
+            in_dim as isize,
+            1,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            gemm::Parallelism::Rayon(0),
+        );
+    }
+    if apply_gelu {
+        out.par_chunks_mut(16_384).for_each(gelu_in_place);
+    }
+    drop((xv, wv, bv, rv));
+    Ok(Some(Tensor::from_vec(out, dims, x.device())?))
+}
+
+#[inline(always)]
+fn layer_norm_row_body(row: &[f32], weight: &[f32], bias: &[f32], eps: f32, out: &mut [f32]) {
+    let n = row.len() as f32;
+    let mean = row.iter().sum::<f32>() / n;
+    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    let inv_std = 1.0 / (var + eps).sqrt();
+    for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
+        *o = (v - mean) * inv_std * w + b;
+    }
+}
+
+dispatch!(
+    layer_norm_row,
+    layer_norm_row_body,
+    (row: &[f32], weight: &[f32], bias: &[f32], eps: f32, out: &mut [f32])
+);
+
+#[inline(always)]
+fn gelu_in_place_body(values: &mut [f32]) {
+    const TWO_SQRT_2_OVER_PI: f32 = 2.0 * 0.797_884_6;
+    for v in values.iter_mut() {
+        let x = *v;
+        let two_u = TWO_SQRT_2_OVER_PI * x * (0.044_715 * x).mul_add(x, 1.0);
+        *v = x / (1.0 + fast_exp(-two_u));
+    }
+}
+
+dispatch!(gelu_in_place, gelu_in_place_body, (values: &mut [f32]));
+
+/// Layer norm over the last dim (two-pass mean/variance, as candle's).
+/// `None` where the CPU kernel does not apply.
+pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Option<Tensor>> {
+    let xs = xs.contiguous()?;
+    let (Some(xv), Some(wv), Some(bv)) = (cpu_view(&xs), cpu_view(weight), cpu_view(bias)) else {
+        return Ok(None);
+    };
+    let dim = xs.dims().last().copied().unwrap_or(1).max(1);
+    let (x, w, b) = (xv.values(), wv.values(), bv.values());
+    if w.len() != dim || b.len() != dim {
+        candle_core::bail!("layer_norm: weight has {} values, rows have {dim}", w.len());
+    }
+    let mut out = vec![0f32; x.len()];
+    let chunk = (16_384 / dim).max(1) * dim;
+    out.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(o, i)| {
+            for (o, i) in o.chunks_mut(dim).zip(i.chunks(dim)) {
+                layer_norm_row(i, w, b, eps as f32, o);
+            }
+        });
+    drop((xv, wv, bv));
+    Ok(Some(Tensor::from_vec(out, xs.dims(), xs.device())?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -221,6 +511,69 @@ mod tests {
         let softmax = softmax_last_dim(&xs).expect("softmax").expect("cpu");
         let reference = candle_nn::ops::softmax_last_dim(&xs).expect("candle");
         assert!(diff(softmax, reference) < 1e-6);
+        // Linear with residual and GELU, and layer norm, against candle.
+        let w = Tensor::from_vec(
+            (0..5 * 37)
+                .map(|i| ((i * 31) % 17) as f32 / 17.0 - 0.5)
+                .collect::<Vec<f32>>(),
+            (5, 37),
+            &Device::Cpu,
+        )
+        .expect("w");
+        let bias = Tensor::new(&[0.1f32, -0.2, 0.3, 0.0, 1.0], &Device::Cpu).expect("b");
+        let res = Tensor::ones((3, 5), candle_core::DType::F32, &Device::Cpu).expect("res");
+        let got = linear(&xs, &w, &bias, Some(&res), true)
+            .expect("linear")
+            .expect("cpu");
+        let reference = xs
+            .matmul(&w.t().expect("t"))
+            .and_then(|y| y.broadcast_add(&bias)?.add(&res)?.gelu())
+            .expect("reference");
+        assert!(diff(got, reference) < 1e-4);
+        let ln_w = Tensor::from_vec(
+            (0..37).map(|i| i as f32 / 37.0).collect::<Vec<f32>>(),
+            37,
+            &Device::Cpu,
+        )
+        .expect("lnw");
+        let ln_b = Tensor::from_vec(
+            (0..37).map(|i| 0.5 - i as f32 / 37.0).collect::<Vec<f32>>(),
+            37,
+            &Device::Cpu,
+        )
+        .expect("lnb");
+        let got = layer_norm(&xs, &ln_w, &ln_b, 1e-6)
+            .expect("ln")
+            .expect("cpu");
+        let reference =
+            candle_nn::ops::layer_norm_slow(&xs, &ln_w, &ln_b, 1e-6).expect("reference");
+        assert!(diff(got, reference) < 1e-5);
+        let gelu_out = gelu(&xs).expect("gelu").expect("cpu");
+        let reference_gelu = xs.gelu().expect("candle gelu");
+        assert!(diff(gelu_out, reference_gelu) < 1e-5);
+        // Attention from a (B, T, 3D) qkv against the composed ops.
+        let (b, t, heads, hd) = (2, 150, 3, 4);
+        let values: Vec<f32> = (0..b * t * 3 * heads * hd)
+            .map(|i| ((i * 7919) % 97) as f32 / 40.0 - 1.2)
+            .collect();
+        let qkv = Tensor::from_vec(values, (b, t, 3 * heads * hd), &Device::Cpu).expect("qkv");
+        let split = qkv
+            .reshape((b, t, 3, heads, hd))
+            .and_then(|x| x.permute((2, 0, 3, 1, 4))?.contiguous())
+            .expect("split");
+        let (q, k, v) = (
+            split.get(0).expect("q"),
+            split.get(1).expect("k"),
+            split.get(2).expect("v"),
+        );
+        let reference =
+            crate::model::ops::attention(&q, &k, &v, crate::model::ops::OpsMode::Differentiable)
+                .and_then(|o| o.transpose(1, 2)?.reshape((b, t, heads * hd)))
+                .expect("reference");
+        let got = attention_from_qkv(&qkv, heads)
+            .expect("attention")
+            .expect("cpu");
+        assert!(diff(got, reference) < 1e-5);
         let gelu_out = gelu(&xs).expect("gelu").expect("cpu");
         let reference = xs.gelu().expect("candle gelu");
         assert!(diff(gelu_out, reference) < 1e-5);

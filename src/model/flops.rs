@@ -68,12 +68,8 @@ pub fn flops_per_forward(cfg: &ModelConfig, frames: usize) -> FlopCount {
         point_head += conv_flops(n, stage_hw[stage], l, f, 3);
         let units = if stage < 3 { 2 } else { 1 };
         point_head += units * 2 * conv_flops(n, stage_hw[stage], f, f, 3);
-        let out_hw = if stage == 0 {
-            (8 * rows, 8 * cols)
-        } else {
-            stage_hw[stage - 1]
-        };
-        point_head += conv_flops(n, out_hw, f, f, 1);
+        // The 1x1 out conv runs before the upsampling (see heads.rs).
+        point_head += conv_flops(n, stage_hw[stage], f, f, 1);
     }
     let image_hw = (cfg.image_height as u64, cfg.image_width as u64);
     let hidden = cfg.dpt_head_hidden as u64;

@@ -5,6 +5,7 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use super::config::ModelConfig;
+use super::cpu_conv;
 use super::layers::{Conv2d, Mlp, PatchUpsample, LINEAR_INIT_STD};
 use super::ops::{self, OpsMode};
 
@@ -15,10 +16,15 @@ fn tokens_to_map(tokens: &Tensor, rows: usize, cols: usize) -> Result<Tensor> {
 }
 
 /// Bilinear resize, align_corners as in DPT's fusion blocks.
-fn resize(xs: &Tensor, h: usize, w: usize) -> Result<Tensor> {
+fn resize(xs: &Tensor, h: usize, w: usize, mode: OpsMode) -> Result<Tensor> {
     let (_, _, cur_h, cur_w) = xs.dims4()?;
     if (cur_h, cur_w) == (h, w) {
         return Ok(xs.clone());
+    }
+    if mode == OpsMode::Fused {
+        if let Some(ys) = cpu_conv::resize_bilinear_align_corners(xs, h, w)? {
+            return Ok(ys);
+        }
     }
     xs.upsample_bilinear2d(h, w, true)
 }
@@ -116,8 +122,15 @@ impl FusionBlock {
             _ => skip.clone(),
         };
         let refined = self.refine_unit.forward(&merged, mode)?;
-        self.out_conv
-            .forward(&resize(&refined, out_hw.0, out_hw.1)?, mode)
+        // DPT resizes, then applies the 1x1 conv. Both are linear per channel
+        // / per pixel and the interpolation weights sum to 1, so the conv goes
+        // first here: same result, computed at the lower resolution.
+        resize(
+            &self.out_conv.forward(&refined, mode)?,
+            out_hw.0,
+            out_hw.1,
+            mode,
+        )
     }
 }
 
@@ -209,7 +222,7 @@ impl DptHead {
         }
         let path = path.ok_or_else(|| candle_core::Error::Msg("DPT has no stages".into()))?;
         let xs = self.head_conv1.forward(&path, mode)?;
-        let xs = resize(&xs, self.image_hw.0, self.image_hw.1)?;
+        let xs = resize(&xs, self.image_hw.0, self.image_hw.1, mode)?;
         let xs = self.head_conv2.forward(&xs, mode)?.relu()?;
         let out = self.head_conv3.forward(&xs, mode)?.permute((0, 2, 3, 1))?;
         let pointmap = out.narrow(3, 0, 3)?.contiguous()?;

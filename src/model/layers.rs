@@ -5,6 +5,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::cpu_conv;
+use super::cpu_kernels;
 use super::ops::{self, count_flops, OpsMode};
 
 /// Standard deviation of linear weights at init (ViT practice).
@@ -37,6 +38,36 @@ impl Linear {
         )?;
         let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
         Ok(Self { weight, bias })
+    }
+}
+
+impl Linear {
+    /// `x W^T + b (+ residual)`, then GELU if `apply_gelu`. In `Fused` mode on
+    /// the CPU, one accumulating gemm does it all (`cpu_kernels::linear`).
+    pub fn forward_with(
+        &self,
+        xs: &Tensor,
+        residual: Option<&Tensor>,
+        apply_gelu: bool,
+        mode: OpsMode,
+    ) -> Result<Tensor> {
+        if mode == OpsMode::Fused {
+            if let Some(ys) =
+                cpu_kernels::linear(xs, &self.weight, &self.bias, residual, apply_gelu)?
+            {
+                let (out_dim, in_dim) = self.weight.dims2()?;
+                count_flops(2 * (xs.elem_count() / in_dim.max(1) * in_dim * out_dim) as u64);
+                return Ok(ys);
+            }
+        }
+        let mut ys = self.forward(xs)?;
+        if let Some(residual) = residual {
+            ys = (ys + residual)?;
+        }
+        if apply_gelu {
+            ys = ops::gelu(&ys, mode)?;
+        }
+        Ok(ys)
     }
 }
 
@@ -76,6 +107,11 @@ impl LayerNorm {
     }
 
     pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        if mode == OpsMode::Fused {
+            if let Some(ys) = cpu_kernels::layer_norm(xs, &self.weight, &self.bias, self.eps)? {
+                return Ok(ys);
+            }
+        }
         ops::layer_norm(xs, &self.weight, &self.bias, self.eps, mode)
     }
 }
@@ -140,10 +176,10 @@ impl Conv2d {
     /// `cpu_conv` (no backward); everything else uses candle's conv2d.
     pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
         let (out_ch, in_ch, k, _) = self.weight.dims4()?;
-        let fast = if mode == OpsMode::Fused && k == 3 && self.stride == 1 {
-            cpu_conv::conv3x3_same(xs, &self.weight, self.bias.as_ref())?
-        } else {
-            None
+        let fast = match (mode, k, self.stride) {
+            (OpsMode::Fused, 3, 1) => cpu_conv::conv3x3_same(xs, &self.weight, self.bias.as_ref())?,
+            (OpsMode::Fused, 1, 1) => cpu_conv::conv1x1(xs, &self.weight, self.bias.as_ref())?,
+            _ => None,
         };
         let ys = match fast {
             Some(ys) => ys,
@@ -217,6 +253,17 @@ impl Mlp {
 
 impl Mlp {
     pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
-        self.fc2.forward(&ops::gelu(&self.fc1.forward(xs)?, mode)?)
+        self.forward_residual(xs, None, mode)
+    }
+
+    /// `residual + fc2(gelu(fc1(x)))`, the residual add fused into fc2.
+    pub fn forward_residual(
+        &self,
+        xs: &Tensor,
+        residual: Option<&Tensor>,
+        mode: OpsMode,
+    ) -> Result<Tensor> {
+        let hidden = self.fc1.forward_with(xs, None, true, mode)?;
+        self.fc2.forward_with(&hidden, residual, false, mode)
     }
 }

@@ -1,9 +1,10 @@
 //! Pre-norm ViT block and the sine-cosine embeddings shared by the encoder
 //! and the metadata embedding.
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use super::cpu_kernels;
 use super::layers::{LayerNorm, Linear, Mlp};
 use super::ops::{self, OpsMode};
 
@@ -24,13 +25,23 @@ impl Attention {
         })
     }
 
-    pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+    /// `residual + proj(attention(x))`; the residual add is fused into the
+    /// output projection.
+    pub fn forward(&self, xs: &Tensor, residual: &Tensor, mode: OpsMode) -> Result<Tensor> {
         let (batch, tokens, dim) = xs.dims3()?;
         let head_dim = dim / self.heads;
+        let qkv = self.qkv.forward_with(xs, None, false, mode)?;
+        if mode == OpsMode::Fused {
+            if let Some(attended) = cpu_kernels::attention_from_qkv(&qkv, self.heads)? {
+                // Same matmul FLOPs as `ops::attention` counts.
+                ops::count_flops(4 * (batch * tokens * tokens * dim) as u64);
+                return self
+                    .proj
+                    .forward_with(&attended, Some(residual), false, mode);
+            }
+        }
         // (B, T, 3, H, hd) -> (3, B, H, T, hd)
-        let qkv = self
-            .qkv
-            .forward(xs)?
+        let qkv = qkv
             .reshape((batch, tokens, 3, self.heads, head_dim))?
             .permute((2, 0, 3, 1, 4))?
             .contiguous()?;
@@ -39,7 +50,7 @@ impl Attention {
         let v = qkv.get(2)?;
         let attended = ops::attention(&q, &k, &v, mode)?;
         let merged = attended.transpose(1, 2)?.reshape((batch, tokens, dim))?;
-        self.proj.forward(&merged)
+        self.proj.forward_with(&merged, Some(residual), false, mode)
     }
 }
 
@@ -69,9 +80,11 @@ impl Block {
     }
 
     pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
-        let xs = (xs + self.attn.forward(&self.norm1.forward(xs, mode)?, mode)?)?;
-        let mlp_out = self.mlp.forward(&self.norm2.forward(&xs, mode)?, mode)?;
-        xs + mlp_out
+        let xs = self
+            .attn
+            .forward(&self.norm1.forward(xs, mode)?, xs, mode)?;
+        self.mlp
+            .forward_residual(&self.norm2.forward(&xs, mode)?, Some(&xs), mode)
     }
 }
 
