@@ -172,6 +172,12 @@ impl fmt::Display for MetadataSelection {
     }
 }
 
+/// The default metadata selection for a log and why (see
+/// [`MetadataSelection::default_for`]).
+pub fn default_metadata(cameras: &[CameraStream], reference: usize) -> (MetadataSelection, String) {
+    MetadataSelection::default_for(cameras, reference)
+}
+
 /// Pose of `camera` in the rig frame (the reference camera's frame), metric.
 /// The reference itself is the identity even without extrinsics.
 pub fn ref_from_cam(

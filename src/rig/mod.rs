@@ -14,7 +14,7 @@ pub mod sync;
 pub mod window;
 
 pub use letterbox::{Letterbox, LetterboxedImage};
-pub use metadata::{ref_from_cam, MetadataField, MetadataSelection, RigGeometry};
+pub use metadata::{default_metadata, ref_from_cam, MetadataField, MetadataSelection, RigGeometry};
 pub use sync::{median_period_ns, synchronize_all, SyncConfig, SyncReport, Synchronizer, Timestep};
 pub use window::{
     RigWindow, WindowConfig, WindowFrame, WindowPlan, Windower, DEFAULT_FRAME_BUDGET,
@@ -157,5 +157,80 @@ mod tests {
         assert!(windows
             .iter()
             .all(|w| w.frames.len() == 6 && w.frames[0].camera == 0));
+    }
+
+    #[test]
+    fn sample_log_streams_into_complete_windows() {
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("sample-logs/5cam-15s.mcap");
+        let reader = crate::log::LogReader::open(&path).expect("sample log opens");
+        let cameras = &reader.info.cameras;
+        assert_eq!(cameras.len(), 5);
+        let reference = reference_camera(cameras);
+        assert_eq!(cameras[reference].name, "front");
+        let (selection, reason) = default_metadata(cameras, reference);
+        assert_eq!(selection, MetadataSelection::ALL, "{reason}");
+
+        let synchronizer = Synchronizer::new(cameras, reference, SyncConfig::default());
+        let windower = Windower::new(
+            cameras,
+            reference,
+            &WindowConfig::default(),
+            64,
+            64,
+            selection,
+        )
+        .expect("windower");
+        assert_eq!((windower.plan().timesteps, windower.plan().stride), (4, 2));
+        let mut stream = RigStream::new(synchronizer, windower);
+        let mut windows = Vec::new();
+        let mut most_in_flight = 0;
+        for frame in reader.frames().expect("frames") {
+            windows.extend(stream.push(frame.expect("readable frame")));
+            most_in_flight = most_in_flight.max(stream.synchronizer.frames_in_flight());
+        }
+        windows.extend(stream.finish());
+        let report = stream.synchronizer.report();
+        assert_eq!(report.timesteps, 150);
+        assert_eq!(
+            report.complete_timesteps,
+            150,
+            "{:?}",
+            report.summary(cameras)
+        );
+        assert_eq!(report.dropped_frames(), 0);
+        // Within a timestep every frame is within one tolerance of the reference.
+        assert!(report.max_skew_ns <= 2 * report.tolerance_ns);
+        assert_eq!(Some(report.max_skew_ns), reader.info.max_camera_skew_ns());
+        // Streaming: only a few timesteps' frames are held at once.
+        assert!(most_in_flight <= 5 * 5, "{most_in_flight}");
+
+        assert_eq!(windows.len(), 74);
+        assert_eq!(windows.last().and_then(|w| w.timesteps.last()), Some(&149));
+        for window in &windows {
+            assert_eq!(window.frames.len(), 20);
+            assert_eq!(window.frames[0].camera, reference);
+        }
+        // Rig raymap centres of one window's first timestep: mean distance 1
+        // from the reference, and the scale turns them back into metres.
+        let rig = stream.windower.rig();
+        let first = &windows[0];
+        let centres: Vec<f64> = first.frames[..5]
+            .iter()
+            .filter(|f| f.camera != reference)
+            .map(|f| {
+                let raymap = f.metadata.rig_raymap.as_ref().expect("rig raymap");
+                let c = &raymap[3..6];
+                ((c[0] * c[0] + c[1] * c[1] + c[2] * c[2]) as f64).sqrt()
+            })
+            .collect();
+        let mean = centres.iter().sum::<f64>() / centres.len() as f64;
+        assert!((mean - 1.0).abs() < 1e-5, "{mean}");
+        for frame in &first.frames[..5] {
+            let metric = frame.ref_from_cam_rig.expect("extrinsics");
+            let normalized = rig.ref_from_cam_normalized[frame.camera].expect("pose");
+            let restored = normalized.translation.vector * stream.windower.rig_scale_m_per_unit();
+            assert!((restored - metric.translation.vector).norm() < 1e-9);
+        }
     }
 }

@@ -170,7 +170,7 @@ pub struct Synchronizer {
     reference: usize,
     tolerance_ns: u64,
     max_wait_ns: u64,
-    /// Frame counts from the scan (0: unknown), to tell when a camera is done.
+    /// Frame counts from the scan, to tell when a camera is done.
     expected: Vec<u64>,
     seen: Vec<u64>,
     latest: Vec<Option<u64>>,
@@ -318,6 +318,16 @@ impl Synchronizer {
         self.advance()
     }
 
+    /// A frame of `camera` that could not be read (a `FrameError`): it
+    /// still counts towards the camera's frames from the scan, so the
+    /// camera stops holding back emission after its last frame.
+    pub fn skip_unreadable(&mut self, camera: usize) -> Vec<Timestep> {
+        if let Some(seen) = self.seen.get_mut(camera) {
+            *seen += 1;
+        }
+        self.advance()
+    }
+
     /// No more frames: emit everything still open.
     pub fn finish(&mut self) -> Vec<Timestep> {
         self.finished = true;
@@ -333,7 +343,7 @@ impl Synchronizer {
         let Some(newest) = self.newest_ns else { return };
         let mut horizon = u64::MAX;
         for camera in 0..self.seen.len() {
-            let done = self.expected[camera] > 0 && self.seen[camera] >= self.expected[camera];
+            let done = self.seen[camera] >= self.expected[camera];
             let since = self.latest[camera].or(self.first_seen_ns).unwrap_or(newest);
             let stalled = newest.saturating_sub(since) > self.max_wait_ns;
             if done || stalled {
@@ -673,11 +683,12 @@ pub(crate) mod tests {
         // only a few timesteps' frames were ever held.
         assert!(emitted_before_end >= 7, "{emitted_before_end}");
         assert!(most_in_flight <= 4 * 3, "{most_in_flight}");
-        // Also without the scan's frame counts (no "camera done" shortcut).
+        // Also without trusting the scan's frame counts (no camera is ever
+        // "done": only the horizon of latest timestamps releases frames).
         let unknown_counts: Vec<CameraStream> = cameras
             .iter()
             .map(|c| CameraStream {
-                frame_count: 0,
+                frame_count: u64::MAX,
                 ..c.clone()
             })
             .collect();
@@ -713,6 +724,23 @@ pub(crate) mod tests {
         assert_eq!(out.len(), 40);
         assert_eq!(sync.report().dropped_late, 1);
         assert_eq!(sync.report().missing_per_camera, vec![0, 39]);
+    }
+
+    #[test]
+    fn finished_and_empty_cameras_do_not_hold_emission() {
+        // Camera 1 has no frames in the log; camera 0's last frame cannot be
+        // decoded. Everything comes out without finish().
+        let times: Vec<u64> = (0..5).map(|i| i * 100 * MS).collect();
+        let cameras = vec![camera("front", times.clone()), camera("rear", vec![])];
+        let mut sync = Synchronizer::new(&cameras, 0, SyncConfig::default());
+        let mut out = Vec::new();
+        for &t in &times[..4] {
+            out.extend(sync.push(frame(0, t)));
+        }
+        assert!(out.len() < 4);
+        out.extend(sync.skip_unreadable(0));
+        assert_eq!(out.len(), 4);
+        assert!(sync.finish().is_empty());
     }
 
     #[test]

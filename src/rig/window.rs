@@ -225,6 +225,11 @@ impl Windower {
         &self.rig
     }
 
+    /// Metres per normalized rig unit, to restore metric scale downstream.
+    pub fn rig_scale_m_per_unit(&self) -> f64 {
+        self.rig.scale_m_per_unit
+    }
+
     pub fn metadata(&self) -> MetadataSelection {
         self.selection
     }
