@@ -352,7 +352,7 @@ impl Windower {
             .as_ref()
             .map(|source| letterbox.intrinsics_to_model(source));
         let rig_raymap = if self.selection.rig {
-            // Window::new checked calibration and extrinsics for every camera.
+            // Windower::new checked calibration and extrinsics for every camera.
             Some(
                 self.raymaps
                     .get(&(frame.camera, width, height))
