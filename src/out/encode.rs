@@ -121,13 +121,13 @@ impl Trajectory {
         self.count += 1;
         self.latest = Some((index, pose));
         self.pending = true;
-        if index % self.stride != 0 {
+        if !index.is_multiple_of(self.stride) {
             return false;
         }
         self.kept.push((index, pose));
         if self.kept.len() > self.max {
             let stride = self.stride * 2;
-            self.kept.retain(|(i, _)| i % stride == 0);
+            self.kept.retain(|(i, _)| i.is_multiple_of(stride));
             self.stride = stride;
         }
         true
