@@ -51,6 +51,8 @@ pub struct BenchRow {
     pub min_s: f64,
     /// `flops / median_s` in GFLOP/s.
     pub gflops: f64,
+    /// `flops / min_s` in GFLOP/s: best of N, like the matmul reference.
+    pub best_gflops: f64,
 }
 
 /// Benchmark results; `Display` prints a table.
@@ -58,7 +60,7 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub device: String,
     pub matmul_size: usize,
-    /// f32 matmul GFLOP/s measured in this run.
+    /// f32 matmul GFLOP/s measured in this run (best of 5).
     pub matmul_gflops: f64,
     pub rows: Vec<BenchRow>,
 }
@@ -148,6 +150,7 @@ fn bench_model(
         median_s,
         min_s: times[0],
         gflops: flops as f64 / median_s / 1e9,
+        best_gflops: flops as f64 / times[0] / 1e9,
     })
 }
 
@@ -192,13 +195,27 @@ impl fmt::Display for BenchReport {
         )?;
         writeln!(
             f,
-            "{:<7} {:>6} {:>12} {:>10} {:>10} {:>10} {:>9} {:>9}",
-            "preset", "frames", "params", "GFLOP", "median s", "min s", "GFLOP/s", "of matmul"
+            "{:<7} {:>6} {:>12} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>7}",
+            "preset",
+            "frames",
+            "params",
+            "GFLOP",
+            "median s",
+            "min s",
+            "GFLOP/s",
+            "best",
+            "median",
+            "best"
+        )?;
+        writeln!(
+            f,
+            "{:<7} {:>6} {:>12} {:>9} {:>9} {:>9} {:>9} {:>9} {:>7} {:>7}",
+            "", "", "", "/forward", "", "", "median", "GFLOP/s", "/matmul", "/matmul"
         )?;
         for row in &self.rows {
             writeln!(
                 f,
-                "{:<7} {:>6} {:>12} {:>10.2} {:>10.4} {:>10.4} {:>9.1} {:>8.0}%",
+                "{:<7} {:>6} {:>12} {:>9.2} {:>9.4} {:>9.4} {:>9.1} {:>9.1} {:>6.0}% {:>6.0}%",
                 row.preset,
                 row.frames,
                 row.params,
@@ -206,7 +223,9 @@ impl fmt::Display for BenchReport {
                 row.median_s,
                 row.min_s,
                 row.gflops,
-                100.0 * row.gflops / self.matmul_gflops
+                row.best_gflops,
+                100.0 * row.gflops / self.matmul_gflops,
+                100.0 * row.best_gflops / self.matmul_gflops
             )?;
         }
         Ok(())
