@@ -134,25 +134,28 @@ impl ModelConfig {
         if self.patch_size == 0 || self.image_height == 0 || self.image_width == 0 {
             return fail("image size and patch size must be positive".into());
         }
-        if self.image_height % self.patch_size != 0 || self.image_width % self.patch_size != 0 {
+        if !self.image_height.is_multiple_of(self.patch_size)
+            || !self.image_width.is_multiple_of(self.patch_size)
+        {
             return fail(format!(
                 "image {}x{} is not a multiple of patch {}",
                 self.image_height, self.image_width, self.patch_size
             ));
         }
-        if self.enc_dim == 0 || self.enc_dim % 8 != 0 {
+        if self.enc_dim == 0 || !self.enc_dim.is_multiple_of(8) {
             return fail(format!(
                 "enc_dim {} must be a positive multiple of 8 (four sine-cosine metadata parts)",
                 self.enc_dim
             ));
         }
-        if self.enc_heads == 0 || self.enc_dim % self.enc_heads != 0 {
+        if self.enc_heads == 0 || !self.enc_dim.is_multiple_of(self.enc_heads) {
             return fail(format!(
                 "enc_dim {} not divisible by enc_heads {}",
                 self.enc_dim, self.enc_heads
             ));
         }
-        if self.dec_heads == 0 || self.dec_dim == 0 || self.dec_dim % self.dec_heads != 0 {
+        if self.dec_heads == 0 || self.dec_dim == 0 || !self.dec_dim.is_multiple_of(self.dec_heads)
+        {
             return fail(format!(
                 "dec_dim {} not divisible by dec_heads {}",
                 self.dec_dim, self.dec_heads

@@ -231,6 +231,9 @@ pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> 
             let q = &input[base + t0 * three_dim..];
             let k = &input[base + dim..];
             let v = &input[base + 2 * dim..];
+            // Rebinding makes the closure capture the whole Send wrapper, not
+            // its raw-pointer field (edition-2021 disjoint capture).
+            #[allow(clippy::redundant_locals)]
             let out_ptr = out_ptr;
             // SAFETY: q/k/v are strided views inside `input`: the last element
             // read is at row (tokens - 1) * 3D + head_dim - 1 past each start,

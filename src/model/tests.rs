@@ -395,3 +395,20 @@ fn preset_parameter_counts() {
     eprintln!("small: {small:?}\nlarge: {large:?}");
     assert!(small.total < 5_000_000);
 }
+
+#[test]
+fn varmap_copy_builds_the_same_model() {
+    let cfg = tiny();
+    let model = Rig3r::new_random(&cfg, 6, &Device::Cpu).expect("model");
+    let varmap = model.to_varmap().expect("varmap");
+    assert_eq!(varmap.all_vars().len(), model.params().len());
+    let vb = candle_nn::VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &Device::Cpu);
+    let mut trainable = Rig3r::from_var_builder(&cfg, vb).expect("from varmap");
+    trainable.set_ops_mode(OpsMode::Differentiable);
+    let window = input(&cfg, 2);
+    let diff = prediction_diff(
+        &model.forward(&window).expect("forward"),
+        &trainable.forward(&window).expect("forward"),
+    );
+    assert!(diff < 1e-4, "max difference {diff}");
+}
