@@ -27,25 +27,11 @@ fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<
     f(&values[start..end]).map(Some)
 }
 
-/// Weight (c_out, c_in, 3, 3) -> (kh, kw, c_in, c_out): per kernel row a
-/// row-major (3*c_in x c_out) gemm operand.
-fn weight_by_kernel_row(weight: &[f32], c_in: usize, c_out: usize) -> Vec<f32> {
-    let mut out = vec![0f32; 9 * c_in * c_out];
-    for co in 0..c_out {
-        for c in 0..c_in {
-            for tap in 0..9 {
-                out[(tap * c_in + c) * c_out + co] = weight[(co * c_in + c) * 9 + tap];
-            }
-        }
-    }
-    out
-}
-
 /// Output of one frame: (c_out, h, w) values with bias added.
 #[allow(clippy::too_many_arguments)]
 fn conv_frame(
     input: &[f32],
-    weight_rows: &[f32],
+    weight: &[f32],
     bias: Option<&[f32]>,
     c_in: usize,
     c_out: usize,
@@ -55,55 +41,56 @@ fn conv_frame(
     out: &mut [f32],
 ) {
     let (hp, wp) = (h + 2, w + 2);
-    // Padded channels-last input; one extra row of padding at the end so that
-    // the last tap's row range stays in bounds.
-    let mut padded = vec![0f32; (hp * wp + 2) * c_in];
+    // Zero-padded input planes, channel-major like the input, so each row is
+    // one memcpy and every tap's gemm operand is column-major with unit row
+    // stride (gemm then reads it without repacking).
+    let plane = hp * wp;
+    let mut padded = vec![0f32; plane * c_in];
     for c in 0..c_in {
-        let plane = &input[c * h * w..(c + 1) * h * w];
+        let src = &input[c * h * w..(c + 1) * h * w];
+        let dst = &mut padded[c * plane..(c + 1) * plane];
         for y in 0..h {
-            let dst_row = (y + 1) * wp + 1;
-            for (x, &v) in plane[y * w..(y + 1) * w].iter().enumerate() {
-                padded[(dst_row + x) * c_in + c] = v;
-            }
+            dst[(y + 1) * wp + 1..(y + 1) * wp + 1 + w].copy_from_slice(&src[y * w..(y + 1) * w]);
         }
     }
-    // Output on the padded grid, channel-major: (c_out, rows). Only rows
-    // r = y*wp + x with y < h, x < w are kept.
+    // Output on the padded grid, channel-major: (c_out, rows). Output pixel
+    // r = y*wp + x of tap (kh, kw) reads padded pixel r + kh*wp + kw, so each
+    // tap is one accumulating gemm over a shifted, contiguous pixel range.
+    // Only r with y < h, x < w are kept.
     let rows = (h - 1) * wp + w;
     let mut grid = vec![0f32; c_out * rows];
     for kh in 0..3 {
-        // The three taps of kernel row kh read adjacent pixels, so input row
-        // r + kh*wp holds their 3*c_in values contiguously: one gemm with
-        // K = 3*c_in over rows that overlap (row stride c_in).
-        let offset = kh * wp * c_in;
-        let rhs = &weight_rows[kh * 3 * c_in * c_out..(kh + 1) * 3 * c_in * c_out];
-        // SAFETY: lhs is `rows` x 3*c_in with row stride c_in from `offset`;
-        // its last element, offset + (rows-1)*c_in + 3*c_in - 1, is below
-        // (hp*wp + 2)*c_in since kh*wp + rows + 2 <= hp*wp + 2. rhs is the
-        // (3*c_in x c_out) row-major block of kernel row kh. dst is
-        // (rows x c_out) with column stride `rows`.
-        unsafe {
-            gemm::gemm(
-                rows,
-                c_out,
-                3 * c_in,
-                grid.as_mut_ptr(),
-                rows as isize,
-                1,
-                kh != 0,
-                padded.as_ptr().add(offset),
-                1,
-                c_in as isize,
-                rhs.as_ptr(),
-                1,
-                c_out as isize,
-                1.0,
-                1.0,
-                false,
-                false,
-                false,
-                parallelism,
-            );
+        for kw in 0..3 {
+            let tap = kh * 3 + kw;
+            let offset = kh * wp + kw;
+            // SAFETY: lhs is `rows` x c_in, element (r, c) at
+            // offset + r + c*plane; the largest, offset + rows - 1 +
+            // (c_in-1)*plane, is inside `padded` since offset + rows <= plane.
+            // rhs is the (c_in x c_out) tap of the (c_out, c_in, 3, 3) weight
+            // (strides 9 and 9*c_in). dst is (rows x c_out), column stride rows.
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    c_out,
+                    c_in,
+                    grid.as_mut_ptr(),
+                    rows as isize,
+                    1,
+                    tap != 0,
+                    padded.as_ptr().add(offset),
+                    plane as isize,
+                    1,
+                    weight.as_ptr().add(tap),
+                    (9 * c_in) as isize,
+                    9,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                );
+            }
         }
     }
     for co in 0..c_out {
@@ -134,8 +121,6 @@ pub fn conv3x3_same(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Resul
     };
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
-            let kernel = weight_by_kernel_row(kernel, c_in, c_out);
-            let kernel = kernel.as_slice();
             let mut out = vec![0f32; n * c_out * h * w];
             let frame_in = c_in * h * w;
             let frame_out = c_out * h * w;
