@@ -11,5 +11,6 @@ pub mod model;
 pub mod rig;
 pub mod stitch;
 pub mod out;
+pub mod pipeline;
 pub mod synth;
 pub mod util;

@@ -81,6 +81,47 @@ enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Run Rig3R over a drive log and write poses, pointmaps and the rig calibration as MCAP.
+    #[command(
+        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
+    )]
+    Process {
+        log: PathBuf,
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Model directory (config.json + model.safetensors); default: the shipped model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Use a randomly initialized `small` model (plumbing checks only: its poses mean nothing).
+        #[arg(long, conflicts_with = "model")]
+        random_weights: bool,
+        /// Replace the model by the log's ground-truth raymaps (a test double that checks the
+        /// pipeline around the model; needs ground-truth poses in the log).
+        #[arg(long, hide = true, conflicts_with_all = ["model", "random_weights"])]
+        ground_truth_raymaps: bool,
+        /// Metadata the model gets: all, none, or a list of cam,time,rig (default: all when the
+        /// log has calibration and extrinsics, none otherwise).
+        #[arg(long)]
+        metadata: Option<rig3r::rig::MetadataSelection>,
+        /// Timesteps per window (default: as many as the frame budget allows).
+        #[arg(long)]
+        window_timesteps: Option<usize>,
+        /// Timesteps between window starts (default: half a window; windows always overlap).
+        #[arg(long)]
+        stride: Option<usize>,
+        /// Most frames per window.
+        #[arg(long, default_value_t = rig3r::rig::DEFAULT_FRAME_BUDGET)]
+        frame_budget: usize,
+        /// Points below this confidence are left out of the point clouds.
+        #[arg(long, default_value_t = 1.5)]
+        confidence: f32,
+        /// Also write the run report as JSON here.
+        #[arg(long)]
+        report: Option<PathBuf>,
+        /// Also write a Rerun .rrd recording (needs the opt-in `rerun` cargo feature).
+        #[arg(long)]
+        rrd: Option<PathBuf>,
+    },
     /// Benchmarks that print figures and ratios measured in one run.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -88,6 +129,18 @@ enum Command {
 
 #[derive(Subcommand)]
 enum BenchCommand {
+    /// Model forward time per window and achieved GFLOP/s against this machine's f32 matmul rate.
+    #[command(after_help = "Example:\n  rig3r bench model --large-frames 2")]
+    Model {
+        /// Frames per window for the small preset.
+        #[arg(long, default_value_t = 24)]
+        small_frames: usize,
+        /// Frames for the large (paper) preset; 0 skips it.
+        #[arg(long, default_value_t = 2)]
+        large_frames: usize,
+        #[arg(long, default_value_t = 3)]
+        repeat: usize,
+    },
     /// Demux + JPEG decode throughput against bare JPEG decoding of the same images.
     #[command(after_help = "Example:\n  rig3r bench demux sample-logs/5cam-15s.mcap --repeat 3")]
     Demux {
@@ -170,6 +223,122 @@ fn run(cli: Cli) -> Result<()> {
                 bytes as f64 / 1e6,
                 started.elapsed().as_secs_f64()
             );
+            Ok(())
+        }
+        Command::Process {
+            log,
+            output,
+            model,
+            random_weights,
+            ground_truth_raymaps,
+            metadata,
+            window_timesteps,
+            stride,
+            frame_budget,
+            confidence,
+            report,
+            rrd,
+        } => {
+            if rrd.is_some() {
+                bail!(
+                    "--rrd needs the opt-in `rerun` cargo feature, which is not built yet; meanwhile Rerun opens the output directly (`rerun {}`) or converts it: `rerun mcap convert {} -o OUT.rrd`",
+                    output.display(),
+                    output.display()
+                );
+            }
+            rig3r::model::tune_allocator();
+            let options = rig3r::pipeline::ProcessOptions {
+                metadata,
+                window: rig3r::rig::WindowConfig {
+                    timesteps: window_timesteps,
+                    stride,
+                    frame_budget,
+                },
+                confidence_threshold: confidence,
+                ..Default::default()
+            };
+            let mut predictor: Box<dyn rig3r::pipeline::WindowPredictor> = if ground_truth_raymaps {
+                let info = LogReader::open(&log)?.info;
+                Box::new(rig3r::pipeline::GroundTruthPredictor::new(
+                    &info,
+                    rig3r::model::ModelConfig::small(),
+                )?)
+            } else if random_weights {
+                let cfg = rig3r::model::ModelConfig::small();
+                let model = rig3r::model::Rig3r::new_random(&cfg, 0, &candle_core::Device::Cpu)?;
+                Box::new(rig3r::pipeline::ModelPredictor {
+                    model,
+                    name: "small preset, random weights (seed 0)".into(),
+                })
+            } else {
+                let dir = model.unwrap_or_else(|| {
+                    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default")
+                });
+                if !dir.join(rig3r::model::CONFIG_FILE).exists() {
+                    bail!(
+                        "no model at {}: the trained default model is not shipped yet; pass --model DIR, or --random-weights to check the plumbing",
+                        dir.display()
+                    );
+                }
+                let model = rig3r::model::Rig3r::load_dir(&dir, &candle_core::Device::Cpu)
+                    .with_context(|| format!("loading the model in {}", dir.display()))?;
+                Box::new(rig3r::pipeline::ModelPredictor {
+                    model,
+                    name: dir.display().to_string(),
+                })
+            };
+            let bar = rig3r::util::progress::bar(0, "windows");
+            let result = rig3r::pipeline::process(
+                &log,
+                &output,
+                predictor.as_mut(),
+                &options,
+                |done, total| {
+                    bar.set_length(total as u64);
+                    bar.set_position(done as u64);
+                    if bar.is_hidden() && (done % 10 == 0 || done == total) {
+                        tracing::info!("process: {done}/{total} windows");
+                    }
+                },
+            );
+            bar.finish_and_clear();
+            let run = result?;
+            for warning in &run.warnings {
+                tracing::warn!("{warning}");
+            }
+            if let Some(path) = &report {
+                std::fs::write(path, serde_json::to_string_pretty(&run)?)
+                    .with_context(|| format!("writing the report {}", path.display()))?;
+            }
+            println!(
+                "wrote {}: {} windows, {} of {} frames posed, {:.1} images/s; metadata {}; {}",
+                output.display(),
+                run.windows,
+                run.frames_posed,
+                run.frames_in_log,
+                run.images_per_s,
+                run.metadata,
+                run.scale_note
+            );
+            for (stage, seconds, share) in run.times.shares() {
+                println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
+            }
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Model {
+            small_frames,
+            large_frames,
+            repeat,
+        }) => {
+            rig3r::model::tune_allocator();
+            let options = rig3r::model::BenchOptions {
+                small_frames: small_frames.max(1),
+                large_frames: (large_frames > 0).then_some(large_frames),
+                repeats: repeat.max(1),
+                ..Default::default()
+            };
+            let report = rig3r::model::bench_forward(&options, &candle_core::Device::Cpu)?;
+            println!("{report}");
             Ok(())
         }
         Command::Bench(BenchCommand::Demux { log, repeat }) => {

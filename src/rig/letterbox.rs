@@ -50,9 +50,11 @@ struct Taps {
 
 impl Letterbox {
     /// The letterbox of a `src_width`×`src_height` image in a
-    /// `dst_width`×`dst_height` model input. The offset is rounded to whole
-    /// pixels so the padding is a whole number of rows or columns on each
-    /// side (the map stays exact either way).
+    /// `dst_width`×`dst_height` model input, centred exactly: the source
+    /// image centre lands on the model image centre, so a principal point at
+    /// the image centre (the paper's assumption when reading intrinsics off
+    /// a raymap) stays at the centre. The padding edge may fall mid-pixel;
+    /// the validity mask marks pixels whose centre is on the image.
     pub fn new(
         src_width: u32,
         src_height: u32,
@@ -74,7 +76,7 @@ impl Letterbox {
             if free.abs() < 1e-9 {
                 0.0
             } else {
-                (free / 2.0).round().max(0.0)
+                (free / 2.0).max(0.0)
             }
         };
         Ok(Letterbox {
@@ -306,8 +308,9 @@ mod tests {
         let letterbox = Letterbox::new(96, 144, 64, 64).expect("letterbox");
         assert!((letterbox.scale - 64.0 / 144.0).abs() < 1e-15);
         assert_eq!(letterbox.offset_y, 0.0);
-        // Content is 42.67 px wide; (64 - 42.67) / 2 = 10.67 rounds to 11.
-        assert_eq!(letterbox.offset_x, 11.0);
+        // Content is 42.67 px wide; (64 - 42.67) / 2 = 10.67, so the centres coincide.
+        assert!((letterbox.offset_x - (64.0 - 96.0 * 64.0 / 144.0) / 2.0).abs() < 1e-12);
+        assert!((letterbox.to_model(48.0, 72.0).0 - 32.0).abs() < 1e-12);
     }
 
     #[test]
@@ -315,7 +318,7 @@ mod tests {
         let letterbox = Letterbox::new(1920, 1080, 64, 64).expect("letterbox");
         assert!((letterbox.scale - 1.0 / 30.0).abs() < 1e-15);
         assert_eq!(letterbox.offset_x, 0.0);
-        assert_eq!(letterbox.offset_y, 14.0);
+        assert!((letterbox.offset_y - 14.0).abs() < 1e-12);
     }
 
     #[test]
@@ -331,7 +334,7 @@ mod tests {
         // A known point: the source centre lands on the content centre.
         let letterbox = Letterbox::new(96, 144, 64, 64).expect("letterbox");
         let (mx, my) = letterbox.to_model(48.0, 72.0);
-        assert!((mx - (11.0 + 48.0 * 64.0 / 144.0)).abs() < 1e-12);
+        assert!((mx - 32.0).abs() < 1e-12);
         assert!((my - 32.0).abs() < 1e-12);
     }
 
@@ -405,8 +408,8 @@ mod tests {
         mask_matches_content_area(1920, 1080);
         mask_matches_content_area(32, 16); // upscaling
         let letterbox = Letterbox::new(96, 144, 64, 64).expect("letterbox");
-        // 42.67 px of content starting at column 11: columns 11..=53, all rows.
-        assert_eq!(letterbox.valid_count(), 43 * 64);
+        // 42.67 px of content from x = 10.67 to 53.33: pixel centres 11.5..=52.5, all rows.
+        assert_eq!(letterbox.valid_count(), 42 * 64);
     }
 
     #[test]

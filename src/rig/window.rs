@@ -669,8 +669,8 @@ mod tests {
             let expected = Raymap::from_camera(&model, &pose).to_f32();
             assert_eq!(frame.metadata.rig_raymap.as_ref(), Some(&expected));
             assert_eq!(frame.ref_from_cam_rig, rig.ref_from_cam[frame.camera]);
-            // Portrait 96x144 in 64x64: 43 valid columns of 64 rows.
-            assert_eq!(frame.valid.iter().filter(|&&v| v == 1).count(), 43 * 64);
+            // Portrait 96x144 in 64x64, centred exactly: 42 valid columns of 64 rows.
+            assert_eq!(frame.valid.iter().filter(|&&v| v == 1).count(), 42 * 64);
         }
         // Reference frame: identity raymap.
         let lead = &windows[0].frames[0];

@@ -1,0 +1,211 @@
+//! Decode a window's predictions into cameras: intrinsics and pose from each
+//! pose raymap (closed form, geometry module), the letterbox undone, points
+//! moved into their camera's frame, the rig pose from each rig raymap, and
+//! metric scale restored from the known rig calibration when there is one.
+
+use nalgebra::{Isometry3, Point3};
+
+use crate::camera::Intrinsics;
+use crate::geometry::{
+    recover_camera, recover_centre, recover_rotation, GeometryError, Raymap, RecoveredCamera,
+};
+use crate::model::FramePrediction;
+use crate::rig::{RigGeometry, RigWindow};
+
+use super::PipelineError;
+
+/// One frame's decoded camera, in the window's reference frame.
+#[derive(Debug, Clone)]
+pub struct DecodedFrame {
+    pub camera: usize,
+    pub timestep: usize,
+    pub timestamp_ns: u64,
+    /// Pose in the window's reference frame, in metres when `WindowCameras::metric`.
+    pub ref_from_cam: Isometry3<f64>,
+    /// Estimated intrinsics at the source image size.
+    pub intrinsics: Intrinsics,
+    /// Pose in the rig frame (reference camera) from the rig raymap, same units.
+    pub rig_from_cam: Option<Isometry3<f64>>,
+    /// Estimated intrinsics from the rig raymap, at the source image size.
+    pub rig_intrinsics: Option<Intrinsics>,
+    /// Valid (non-padding) pixels' points in this camera's frame, colours and confidence.
+    pub points_cam: Vec<[f32; 3]>,
+    pub colors: Vec<[u8; 3]>,
+    pub confidence: Vec<f32>,
+}
+
+/// All decoded frames of one window.
+#[derive(Debug, Clone)]
+pub struct WindowCameras {
+    pub window: usize,
+    pub frames: Vec<DecodedFrame>,
+    /// Metres per predicted unit, when a metric rig calibration gave it.
+    pub metres_per_unit: Option<f64>,
+    pub metric: bool,
+    /// Frames whose raymap could not be decoded, with the reason.
+    pub failures: Vec<String>,
+    /// Frames whose focal length could not be read off the raymap, posed with the calibration's
+    /// (or an assumed 60 degree) intrinsics instead.
+    pub assumed_intrinsics: usize,
+}
+
+/// Horizontal field of view assumed when neither the raymap nor the log gives intrinsics.
+const ASSUMED_HFOV_DEG: f64 = 60.0;
+
+/// Camera from a raymap: intrinsics and pose in closed form; when the rays do not fit a pinhole
+/// camera (an untrained model, say), the rotation alone with `fallback` intrinsics.
+fn recover_or_assume(
+    raymap: &Raymap,
+    weights: &[f64],
+    fallback: &Intrinsics,
+) -> Result<(RecoveredCamera, bool), GeometryError> {
+    match recover_camera(raymap, Some(weights)) {
+        Ok(camera) => Ok((camera, false)),
+        Err(_) => {
+            let rotation = recover_rotation(raymap, fallback, Some(weights))?;
+            let centre = recover_centre(raymap, Some(weights))?;
+            let ref_from_cam = Isometry3::from_parts(centre.into(), rotation);
+            Ok((
+                RecoveredCamera {
+                    intrinsics: fallback.clone(),
+                    ref_from_cam,
+                },
+                true,
+            ))
+        }
+    }
+}
+
+/// Least distance (m) between two cameras of the rig for their baseline to set the scale.
+const MIN_BASELINE_M: f64 = 0.05;
+
+pub fn decode_window(
+    window: &RigWindow,
+    predictions: &[FramePrediction],
+    rig: Option<&RigGeometry>,
+) -> Result<WindowCameras, PipelineError> {
+    if predictions.len() != window.frames.len() {
+        return Err(PipelineError::Internal(format!(
+            "window {}: {} predictions for {} frames",
+            window.index,
+            predictions.len(),
+            window.frames.len()
+        )));
+    }
+    let mut frames = Vec::with_capacity(window.frames.len());
+    let mut failures = Vec::new();
+    let mut assumed_intrinsics = 0;
+    for (frame, prediction) in window.frames.iter().zip(predictions) {
+        let (w, h) = (prediction.width, prediction.height);
+        let weights: Vec<f64> = frame
+            .valid
+            .iter()
+            .map(|&v| if v > 0 { 1.0 } else { 0.0 })
+            .collect();
+        let fallback = frame.model_intrinsics.clone().unwrap_or_else(|| {
+            let focal = w as f64 / 2.0 / (ASSUMED_HFOV_DEG.to_radians() / 2.0).tan();
+            Intrinsics::centered(w as u32, h as u32, focal, focal)
+        });
+        let decoded = Raymap::from_f32(w, h, &prediction.pose_raymap)
+            .and_then(|raymap| recover_or_assume(&raymap, &weights, &fallback));
+        let pose = match decoded {
+            Ok((pose, assumed)) => {
+                assumed_intrinsics += assumed as usize;
+                pose
+            }
+            Err(e) => {
+                failures.push(format!(
+                    "window {} camera {} timestep {}: pose raymap: {e}",
+                    window.index, frame.camera, frame.timestep
+                ));
+                continue;
+            }
+        };
+        let rig_pose = Raymap::from_f32(w, h, &prediction.rig_raymap)
+            .and_then(|raymap| recover_or_assume(&raymap, &weights, &fallback))
+            .ok()
+            .map(|(camera, _)| camera);
+        let cam_from_ref = pose.ref_from_cam.inverse();
+        let mut points_cam = Vec::new();
+        let mut colors = Vec::new();
+        let mut confidence = Vec::new();
+        for v in 0..h {
+            for u in 0..w {
+                let i = v * w + u;
+                if weights.get(i).copied().unwrap_or(0.0) == 0.0 {
+                    continue;
+                }
+                let p = &prediction.pointmap[3 * i..3 * i + 3];
+                let in_cam = cam_from_ref * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                points_cam.push([in_cam.x as f32, in_cam.y as f32, in_cam.z as f32]);
+                let rgb = frame
+                    .colors
+                    .get_pixel_checked(u as u32, v as u32)
+                    .map(|p| p.0)
+                    .unwrap_or([0, 0, 0]);
+                colors.push(rgb);
+                confidence.push(prediction.confidence.get(i).copied().unwrap_or(0.0));
+            }
+        }
+        frames.push(DecodedFrame {
+            camera: frame.camera,
+            timestep: frame.timestep,
+            timestamp_ns: frame.timestamp_ns,
+            ref_from_cam: pose.ref_from_cam,
+            intrinsics: frame.letterbox.intrinsics_to_source(&pose.intrinsics),
+            rig_from_cam: rig_pose.as_ref().map(|r| r.ref_from_cam),
+            rig_intrinsics: rig_pose.map(|r| frame.letterbox.intrinsics_to_source(&r.intrinsics)),
+            points_cam,
+            colors,
+            confidence,
+        });
+    }
+    let metres_per_unit = rig.and_then(|rig| metric_scale(&frames, rig));
+    if let Some(scale) = metres_per_unit {
+        for frame in &mut frames {
+            frame.ref_from_cam.translation.vector *= scale;
+            if let Some(rig_from_cam) = frame.rig_from_cam.as_mut() {
+                rig_from_cam.translation.vector *= scale;
+            }
+            let s = scale as f32;
+            for p in &mut frame.points_cam {
+                p.iter_mut().for_each(|c| *c *= s);
+            }
+        }
+    }
+    Ok(WindowCameras {
+        window: window.index,
+        frames,
+        metres_per_unit,
+        metric: metres_per_unit.is_some(),
+        failures,
+        assumed_intrinsics,
+    })
+}
+
+/// Metres per predicted unit: the median, over frames of non-reference cameras, of the camera's
+/// calibrated distance from the reference camera over the distance the rig raymap predicts.
+/// The rig raymap is free of ego motion (paper §3.1), so trigger skew between cameras does not
+/// bias it the way comparing cameras of one timestep would. None without a calibrated baseline.
+fn metric_scale(frames: &[DecodedFrame], rig: &RigGeometry) -> Option<f64> {
+    let mut ratios: Vec<f64> = frames
+        .iter()
+        .filter_map(|frame| {
+            let metric = rig
+                .ref_from_cam
+                .get(frame.camera)?
+                .as_ref()?
+                .translation
+                .vector
+                .norm();
+            let predicted = frame.rig_from_cam?.translation.vector.norm();
+            (metric >= MIN_BASELINE_M && predicted > 1e-9 && predicted.is_finite())
+                .then(|| metric / predicted)
+        })
+        .collect();
+    if ratios.is_empty() {
+        return None;
+    }
+    ratios.sort_by(|x, y| x.total_cmp(y));
+    Some(ratios[ratios.len() / 2])
+}

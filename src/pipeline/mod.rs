@@ -1,0 +1,527 @@
+//! `process`: the main job. Log → rig windows → model → cameras → stitched
+//! trajectory → a new MCAP with the input's channels plus /rig3r/ results.
+//!
+//! Everything streams: frames are decoded as the log is read, windows are
+//! cut as timesteps complete, and each window's new frames are written as
+//! soon as it is aligned, so memory stays flat however long the log is.
+
+pub mod calibration;
+pub mod decode;
+pub mod predict;
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::Isometry3;
+use serde::Serialize;
+
+use crate::log::{LogInfo, LogReader};
+use crate::out::{OutputCamera, OutputFrame, OutputWriter, RigPose};
+use crate::rig::{
+    reference_camera, MetadataSelection, RigGeometry, RigStream, RigWindow, SyncConfig,
+    Synchronizer, WindowConfig, WindowPlan, Windower,
+};
+use crate::stitch::{Stitcher, WindowAlignment, WindowFramePose, WindowPoses};
+pub use calibration::{RigCalibration, RigCalibrationEstimator};
+pub use decode::{decode_window, DecodedFrame, WindowCameras};
+pub use predict::{GroundTruthPredictor, ModelPredictor, WindowPredictor};
+
+#[derive(Debug, thiserror::Error)]
+pub enum PipelineError {
+    #[error("{0}")]
+    Log(#[from] crate::log::LogError),
+    #[error("{0}")]
+    Rig(#[from] crate::rig::RigError),
+    #[error("{0}")]
+    Output(#[from] crate::out::OutputError),
+    #[error("{0}")]
+    Input(String),
+    #[error("model: {0}")]
+    Model(String),
+    #[error("internal error: {0}")]
+    Internal(String),
+    #[error("{path}: {source}")]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+}
+
+/// What `process` is asked to do.
+#[derive(Debug, Clone)]
+pub struct ProcessOptions {
+    /// Metadata fields the model gets; None: all with calibration, none without.
+    pub metadata: Option<MetadataSelection>,
+    pub window: WindowConfig,
+    pub sync: SyncConfig,
+    /// Points below this confidence are left out of the output clouds.
+    pub confidence_threshold: f32,
+    /// Model name and config as recorded in the output.
+    pub model_name: String,
+}
+
+impl Default for ProcessOptions {
+    fn default() -> Self {
+        ProcessOptions {
+            metadata: None,
+            window: WindowConfig::default(),
+            sync: SyncConfig::default(),
+            confidence_threshold: 1.5,
+            model_name: String::new(),
+        }
+    }
+}
+
+/// Seconds spent per stage.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct StageTimes {
+    pub demux_s: f64,
+    pub preprocess_s: f64,
+    pub model_s: f64,
+    pub decode_s: f64,
+    pub stitch_s: f64,
+    pub write_s: f64,
+    pub total_s: f64,
+}
+
+impl StageTimes {
+    /// (stage, seconds, share of the total) rows.
+    pub fn shares(&self) -> Vec<(&'static str, f64, f64)> {
+        let total = self.total_s.max(1e-12);
+        [
+            ("demux", self.demux_s),
+            ("preprocess", self.preprocess_s),
+            ("model", self.model_s),
+            ("decode", self.decode_s),
+            ("stitch", self.stitch_s),
+            ("write", self.write_s),
+        ]
+        .into_iter()
+        .map(|(name, s)| (name, s, s / total))
+        .collect()
+    }
+}
+
+/// The run's report (also written as MCAP metadata and `--report` JSON).
+#[derive(Debug, Clone, Serialize)]
+pub struct ProcessReport {
+    pub input: String,
+    pub output: String,
+    pub model: String,
+    pub model_config: crate::model::ModelConfig,
+    pub metadata: String,
+    pub metadata_reason: String,
+    pub reference_camera: String,
+    pub cameras: Vec<String>,
+    pub window_plan: WindowPlan,
+    pub sync: Vec<String>,
+    pub windows: usize,
+    pub frames_in_log: u64,
+    pub frames_posed: u64,
+    /// Whether poses and points are in metres (from the rig calibration) or up to scale.
+    pub metric: bool,
+    pub scale_note: String,
+    pub alignment: Vec<WindowAlignment>,
+    pub rig_calibration: RigCalibration,
+    pub warnings: Vec<String>,
+    pub times: StageTimes,
+    pub images_per_s: f64,
+    pub peak_rss_mb: Option<f64>,
+}
+
+/// Rig-frame pose of each camera from the nominal calibration, when every piece is there.
+fn nominal_rig(info: &LogInfo, reference: usize) -> Option<RigGeometry> {
+    let rig = RigGeometry::from_cameras(&info.cameras, reference);
+    rig.ref_from_cam.iter().any(|p| p.is_some()).then_some(rig)
+}
+
+/// A short-lived summary of the most recent placed poses, for rig poses of timesteps whose
+/// reference camera frame is missing.
+fn world_from_rig(
+    placed: &[(usize, usize, Isometry3<f64>)],
+    timestep: usize,
+    reference: usize,
+    rig: Option<&RigGeometry>,
+    metric: bool,
+) -> Option<Isometry3<f64>> {
+    let at: Vec<&(usize, usize, Isometry3<f64>)> =
+        placed.iter().filter(|(t, _, _)| *t == timestep).collect();
+    if let Some((_, _, world_from_ref)) = at.iter().find(|(_, c, _)| *c == reference) {
+        return Some(*world_from_ref);
+    }
+    // Only a metric world can use the metric mounting of another camera.
+    let rig = rig.filter(|_| metric)?;
+    at.iter().find_map(|(_, camera, world_from_cam)| {
+        let ref_from_cam = rig.ref_from_cam.get(*camera)?.as_ref()?;
+        Some(world_from_cam * ref_from_cam.inverse())
+    })
+}
+
+/// Run the whole job. `on_window` is called after each window with (done, estimated total).
+pub fn process(
+    input: &Path,
+    output: &Path,
+    predictor: &mut dyn WindowPredictor,
+    options: &ProcessOptions,
+    mut on_window: impl FnMut(usize, usize),
+) -> Result<ProcessReport, PipelineError> {
+    let started = Instant::now();
+    let mut times = StageTimes::default();
+    let clock = Instant::now();
+    let reader = LogReader::open(input)?;
+    reader.require_cameras()?;
+    times.demux_s += clock.elapsed().as_secs_f64();
+    let info = &reader.info;
+    let mut warnings: Vec<String> = info.warnings.clone();
+    let reference = reference_camera(&info.cameras);
+    let (metadata, metadata_reason) = match options.metadata {
+        Some(selection) => (selection, format!("metadata {selection}: as requested")),
+        None => MetadataSelection::default_for(&info.cameras, reference),
+    };
+    tracing::info!("{metadata_reason}");
+    let cfg = predictor.config().clone();
+    let windower = Windower::new(
+        &info.cameras,
+        reference,
+        &options.window,
+        cfg.image_width,
+        cfg.image_height,
+        metadata,
+    )?;
+    let plan = windower.plan().clone();
+    for note in &plan.notes {
+        warnings.push(format!("window plan: {note}"));
+    }
+    let synchronizer = Synchronizer::new(&info.cameras, reference, options.sync.clone());
+    let mut rig_stream = RigStream::new(synchronizer, windower);
+    let rig = nominal_rig(info, reference);
+
+    let clock = Instant::now();
+    let cameras: Vec<OutputCamera> = info
+        .cameras
+        .iter()
+        .map(|c| OutputCamera::new(c.name.clone(), c.frame_id.clone()))
+        .collect();
+    let mut writer = OutputWriter::create(input, output, cameras, options.confidence_threshold)?;
+    times.write_s += clock.elapsed().as_secs_f64();
+
+    let reference_frames = info.cameras[reference].frame_count as usize;
+    let estimated_windows = if reference_frames <= plan.timesteps {
+        1
+    } else {
+        (reference_frames - plan.timesteps).div_ceil(plan.stride) + 1
+    };
+    // The world is the rig frame at the first timestep, turned so z is up when the nominal
+    // mounting of the reference camera is known (translation only when metric).
+    let base_from_ref = info.cameras[reference].base_from_cam;
+    let mut state = RunState {
+        stitcher: Stitcher::new(),
+        calibration: RigCalibrationEstimator::new(info.cameras.len()),
+        alignment: Vec::new(),
+        frames_posed: 0,
+        windows: 0,
+        metric: None,
+        recent: Vec::new(),
+        world_from_first: None,
+        last_rig_timestep: None,
+        failures: 0,
+        assumed_intrinsics: 0,
+    };
+    let mut frame_errors = 0u64;
+    let mut frames = reader.frames()?;
+    loop {
+        let clock = Instant::now();
+        let next = frames.next();
+        times.demux_s += clock.elapsed().as_secs_f64();
+        let clock = Instant::now();
+        let (windows, end) = match next {
+            Some(Ok(frame)) => (rig_stream.push(frame), false),
+            Some(Err(error)) => {
+                frame_errors += 1;
+                if frame_errors <= 20 {
+                    tracing::warn!("{error}");
+                    warnings.push(error.to_string());
+                }
+                continue;
+            }
+            None => (rig_stream.finish(), true),
+        };
+        times.preprocess_s += clock.elapsed().as_secs_f64();
+        for window in windows {
+            state.run_window(
+                &window,
+                predictor,
+                rig.as_ref(),
+                reference,
+                base_from_ref,
+                &mut writer,
+                &mut times,
+                &mut warnings,
+            )?;
+            on_window(state.windows, estimated_windows.max(state.windows));
+        }
+        if end {
+            break;
+        }
+    }
+    if state.assumed_intrinsics > 0 {
+        warnings.push(format!(
+            "{} frames: the focal length could not be read off the predicted raymap; posed with the log's calibration (or an assumed 60 degree field of view)",
+            state.assumed_intrinsics
+        ));
+    }
+    if frame_errors > 20 {
+        warnings.push(format!(
+            "{} more frames could not be read",
+            frame_errors - 20
+        ));
+    }
+    let sync_report = rig_stream.synchronizer.report();
+    warnings.extend(rig_stream.windower.warnings().iter().cloned());
+    if state.windows == 0 {
+        return Err(PipelineError::Input(format!(
+            "{}: not enough synchronized camera frames to make a single window ({})",
+            input.display(),
+            sync_report.summary(&info.cameras).join("; ")
+        )));
+    }
+    let metric = state.metric.unwrap_or(false);
+    let scale_note = if metric {
+        "poses and points are in metres: the scale comes from the log's rig calibration".to_string()
+    } else {
+        "poses and points are up to scale: no metric rig calibration with two or more cameras"
+            .to_string()
+    };
+    let rig_calibration =
+        state
+            .calibration
+            .estimate(&info.cameras, reference, rig.as_ref(), metric);
+    let total_s = started.elapsed().as_secs_f64();
+    times.total_s = total_s;
+    let mut report = ProcessReport {
+        input: input.display().to_string(),
+        output: output.display().to_string(),
+        model: predictor.name(),
+        model_config: cfg,
+        metadata: metadata.to_string(),
+        metadata_reason,
+        reference_camera: info.cameras[reference].name.clone(),
+        cameras: info.cameras.iter().map(|c| c.name.clone()).collect(),
+        window_plan: plan,
+        sync: sync_report.summary(&info.cameras),
+        windows: state.windows,
+        frames_in_log: info.cameras.iter().map(|c| c.frame_count).sum(),
+        frames_posed: state.frames_posed,
+        metric,
+        scale_note,
+        alignment: state.alignment,
+        rig_calibration,
+        warnings,
+        times: times.clone(),
+        images_per_s: 0.0,
+        peak_rss_mb: crate::log::bench::peak_rss_mb(),
+    };
+    report.images_per_s = report.frames_posed as f64 / total_s.max(1e-9);
+    for alignment in &report.alignment {
+        if let Some(problem) = &alignment.problem {
+            report
+                .warnings
+                .push(format!("window {}: {problem}", alignment.window));
+        }
+    }
+    let clock = Instant::now();
+    let records = vec![
+        ("rig3r.run".to_string(), run_record(&report)),
+        (
+            "rig3r.model".to_string(),
+            BTreeMap::from([
+                ("name".to_string(), report.model.clone()),
+                ("config".to_string(), to_json(&report.model_config)),
+            ]),
+        ),
+        (
+            "rig3r.rig_calibration".to_string(),
+            BTreeMap::from([("calibration".to_string(), to_json(&report.rig_calibration))]),
+        ),
+    ];
+    writer.finish(&records)?;
+    let write_finish = clock.elapsed().as_secs_f64();
+    report.times.write_s += write_finish;
+    report.times.total_s += write_finish;
+    Ok(report)
+}
+
+fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
+    BTreeMap::from([
+        ("input".to_string(), report.input.clone()),
+        ("metadata".to_string(), report.metadata.clone()),
+        (
+            "metadata_reason".to_string(),
+            report.metadata_reason.clone(),
+        ),
+        (
+            "reference_camera".to_string(),
+            report.reference_camera.clone(),
+        ),
+        (
+            "window_timesteps".to_string(),
+            report.window_plan.timesteps.to_string(),
+        ),
+        (
+            "window_stride".to_string(),
+            report.window_plan.stride.to_string(),
+        ),
+        ("windows".to_string(), report.windows.to_string()),
+        ("frames_posed".to_string(), report.frames_posed.to_string()),
+        ("metric".to_string(), report.metric.to_string()),
+        ("scale_note".to_string(), report.scale_note.clone()),
+        ("sync".to_string(), report.sync.join("; ")),
+    ])
+}
+
+/// JSON text of a value for a metadata record (records are string maps).
+fn to_json<T: Serialize>(value: &T) -> String {
+    serde_json::to_string(value).unwrap_or_else(|e| format!("\"unserializable: {e}\""))
+}
+
+struct RunState {
+    stitcher: Stitcher,
+    calibration: RigCalibrationEstimator,
+    alignment: Vec<WindowAlignment>,
+    frames_posed: u64,
+    windows: usize,
+    metric: Option<bool>,
+    /// Placed (timestep, camera, world_from_cam) that later rig poses may still need.
+    recent: Vec<(usize, usize, Isometry3<f64>)>,
+    /// world_from_ref0: the turn applied to every pose so the world is z-up.
+    world_from_first: Option<Isometry3<f64>>,
+    last_rig_timestep: Option<usize>,
+    failures: usize,
+    assumed_intrinsics: usize,
+}
+
+impl RunState {
+    #[allow(clippy::too_many_arguments)]
+    fn run_window(
+        &mut self,
+        window: &RigWindow,
+        predictor: &mut dyn WindowPredictor,
+        rig: Option<&RigGeometry>,
+        reference: usize,
+        base_from_ref: Option<Isometry3<f64>>,
+        writer: &mut OutputWriter,
+        times: &mut StageTimes,
+        warnings: &mut Vec<String>,
+    ) -> Result<(), PipelineError> {
+        let clock = Instant::now();
+        let predictions = predictor.predict(window)?;
+        times.model_s += clock.elapsed().as_secs_f64();
+
+        let clock = Instant::now();
+        let cameras = decode_window(window, &predictions, rig)?;
+        times.decode_s += clock.elapsed().as_secs_f64();
+        self.assumed_intrinsics += cameras.assumed_intrinsics;
+        for failure in &cameras.failures {
+            self.failures += 1;
+            if self.failures <= 20 {
+                warnings.push(failure.clone());
+            }
+        }
+        // The world's units are fixed by the first window; a later window that cannot be made
+        // metric is still stitched, by its measured scale.
+        let metric = *self.metric.get_or_insert(cameras.metric);
+        let world_from_first = *self
+            .world_from_first
+            .get_or_insert_with(|| match base_from_ref {
+                Some(base_from_ref) if metric => base_from_ref,
+                Some(base_from_ref) => {
+                    Isometry3::from_parts(Default::default(), base_from_ref.rotation)
+                }
+                None => Isometry3::identity(),
+            });
+
+        let clock = Instant::now();
+        let poses = WindowPoses {
+            index: window.index,
+            frames: cameras
+                .frames
+                .iter()
+                .map(|f| WindowFramePose {
+                    camera: f.camera,
+                    timestep: f.timestep,
+                    timestamp_ns: f.timestamp_ns,
+                    ref_from_cam: f.ref_from_cam,
+                })
+                .collect(),
+            metric: cameras.metric,
+        };
+        // The last window may start early to reach the log's end, so keep the whole window.
+        let keep_from = window.first_timestep;
+        let (placed, alignment) = self.stitcher.add(&poses, keep_from);
+        self.calibration.add(&cameras);
+        times.stitch_s += clock.elapsed().as_secs_f64();
+
+        let clock = Instant::now();
+        let by_key: BTreeMap<(usize, usize), &DecodedFrame> = cameras
+            .frames
+            .iter()
+            .map(|f| ((f.timestep, f.camera), f))
+            .collect();
+        let mut new_timesteps: Vec<(usize, u64)> = Vec::new();
+        for frame in &placed {
+            let Some(decoded) = by_key.get(&(frame.timestep, frame.camera)) else {
+                continue;
+            };
+            let world_from_cam = world_from_first * frame.world_from_cam;
+            // Points scale with the window's similarity (the pose keeps its rotation).
+            let scale = frame.world_from_window.scale as f32;
+            let points_cam: Vec<[f32; 3]> = decoded
+                .points_cam
+                .iter()
+                .map(|p| [p[0] * scale, p[1] * scale, p[2] * scale])
+                .collect();
+            writer.write_frame(&OutputFrame {
+                camera: frame.camera,
+                timestamp_ns: frame.timestamp_ns,
+                world_from_cam,
+                intrinsics: decoded.intrinsics.clone(),
+                points_cam,
+                colors: decoded.colors.clone(),
+                confidence: decoded.confidence.clone(),
+            })?;
+            self.frames_posed += 1;
+            self.recent
+                .push((frame.timestep, frame.camera, world_from_cam));
+            if !new_timesteps.iter().any(|(t, _)| *t == frame.timestep) {
+                new_timesteps.push((frame.timestep, frame.timestamp_ns));
+            }
+        }
+        new_timesteps.sort();
+        for (timestep, fallback_ns) in new_timesteps {
+            if self.last_rig_timestep.is_some_and(|last| timestep <= last) {
+                continue;
+            }
+            // The rig's time is its reference camera's; without that frame, any camera's.
+            let timestamp_ns = window
+                .frames
+                .iter()
+                .find(|f| f.timestep == timestep && f.camera == reference)
+                .map_or(fallback_ns, |f| f.timestamp_ns);
+            if let Some(world_from_rig) =
+                world_from_rig(&self.recent, timestep, reference, rig, metric)
+            {
+                writer.write_rig_pose(&RigPose {
+                    timestamp_ns,
+                    world_from_rig,
+                })?;
+                self.last_rig_timestep = Some(timestep);
+            }
+        }
+        self.recent.retain(|(t, _, _)| *t >= keep_from);
+        times.write_s += clock.elapsed().as_secs_f64();
+        self.alignment.push(alignment);
+        self.windows += 1;
+        Ok(())
+    }
+}

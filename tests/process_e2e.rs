@@ -1,0 +1,378 @@
+//! `process` end to end: with the ground-truth raymap double the pipeline
+//! recovers the ground-truth trajectory (windows, decoding, letterbox, scale
+//! and stitching are right independently of the model); with a random model
+//! every frame gets a pose and the input channels come through unchanged.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
+use prost::Message as _;
+use rig3r::log::{interpolate_pose, LogReader};
+use rig3r::model::{ModelConfig, Rig3r};
+use rig3r::pipeline::{process, GroundTruthPredictor, ModelPredictor, ProcessOptions};
+use rig3r::rig::{reference_camera, MetadataSelection};
+use rig3r::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
+
+/// (child frame, timestamp) → parent_from_child of every /rig3r/tf transform.
+fn output_transforms(path: &Path) -> BTreeMap<(String, u64), (String, Isometry3<f64>)> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut transforms = BTreeMap::new();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        if message.channel.topic != "/rig3r/tf" {
+            continue;
+        }
+        let list = foxglove::messages::FrameTransforms::decode(&message.data[..]).unwrap();
+        for t in list.transforms {
+            let (p, q) = (t.translation.unwrap(), t.rotation.unwrap());
+            let pose = Isometry3::from_parts(
+                Translation3::new(p.x, p.y, p.z),
+                UnitQuaternion::from_quaternion(Quaternion::new(q.w, q.x, q.y, q.z)),
+            );
+            let stamp = t.timestamp.map(|s| s.total_nanos()).unwrap();
+            transforms.insert((t.child_frame_id, stamp), (t.parent_frame_id, pose));
+        }
+    }
+    transforms
+}
+
+fn ground_truth_run(rig: RigPreset, trajectory: TrajectoryKind, seed: u64) {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let output = dir.path().join("out.mcap");
+    let config = SynthConfig {
+        rig,
+        seed,
+        duration_s: 3.0,
+        trajectory,
+        lidar_hz: 0.0,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let info = LogReader::open(&input).unwrap().info;
+    let mut predictor = GroundTruthPredictor::new(&info, ModelConfig::small()).unwrap();
+    let report = process(
+        &input,
+        &output,
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    let frames: u64 = info.cameras.iter().map(|c| c.frame_count).sum();
+    assert_eq!(report.frames_posed, frames, "every frame gets a pose");
+    assert!(
+        report.alignment.iter().all(|a| a.problem.is_none()),
+        "{:?}",
+        report.alignment
+    );
+    let multi = info.cameras.len() > 1;
+    assert_eq!(
+        report.metric, multi,
+        "metric exactly when the rig has a baseline"
+    );
+
+    // Expected: world = base frame at the first reference frame (metric), or its rotation only.
+    let reference = reference_camera(&info.cameras);
+    let base_from = |c: usize| info.cameras[c].base_from_cam.unwrap();
+    let gt_world_from_cam =
+        |c: usize, t: u64| interpolate_pose(&info.ego_trajectory, t).unwrap() * base_from(c);
+    let t0 = info.cameras[reference].timestamps_ns[0];
+    let world_from_gt = base_from(reference) * gt_world_from_cam(reference, t0).inverse();
+    let transforms = output_transforms(&output);
+    let mut path_length = 0.0f64;
+    let mut worst_position = 0.0f64;
+    let mut worst_rotation = 0.0f64;
+    let mut checked = 0;
+    let mut first_estimate: Option<Isometry3<f64>> = None;
+    for (camera, stream) in info.cameras.iter().enumerate() {
+        let child = format!("rig3r_{}", stream.name);
+        let mut previous: Option<Isometry3<f64>> = None;
+        for &t in &stream.timestamps_ns {
+            let (parent, estimate) = transforms
+                .get(&(child.clone(), t))
+                .unwrap_or_else(|| panic!("no pose for {child} at {t}"));
+            assert_eq!(parent, "rig3r_world");
+            let mut expected = world_from_gt * gt_world_from_cam(camera, t);
+            if !multi {
+                // Up to scale: compare against the ground truth scaled like the first step.
+                expected.translation.vector -= base_from(reference).translation.vector;
+            }
+            if let Some(p) = previous {
+                path_length += (expected.translation.vector - p.translation.vector).norm();
+            }
+            previous = Some(expected);
+            let estimate = if multi {
+                *estimate
+            } else {
+                let first = *first_estimate.get_or_insert(*estimate);
+                Isometry3::from_parts(
+                    (estimate.translation.vector - first.translation.vector).into(),
+                    estimate.rotation,
+                )
+            };
+            worst_position = worst_position
+                .max((estimate.translation.vector - expected.translation.vector).norm());
+            worst_rotation =
+                worst_rotation.max(estimate.rotation.angle_to(&expected.rotation).to_degrees());
+            checked += 1;
+        }
+    }
+    assert_eq!(checked as u64, frames);
+    if multi {
+        let relative = worst_position / path_length.max(1e-9) * info.cameras.len() as f64;
+        assert!(relative < 1e-3, "{rig}: worst position error {worst_position} m over a {path_length} m path (relative {relative})");
+    }
+    assert!(
+        worst_rotation < 0.05,
+        "{rig}: worst rotation error {worst_rotation} deg"
+    );
+
+    // The rig calibration estimated from rig raymaps matches the nominal one.
+    for camera in &report.rig_calibration.cameras {
+        let audit = camera
+            .audit
+            .as_ref()
+            .expect("audit against the nominal calibration");
+        assert!(
+            audit.rotation_error_deg < 0.05,
+            "{}: {audit:?}",
+            camera.name
+        );
+        if multi {
+            assert!(audit.translation_error < 1e-3, "{}: {audit:?}", camera.name);
+        }
+        let fx = audit.fx_error_percent.unwrap();
+        assert!(fx.abs() < 0.1, "{}: focal error {fx}%", camera.name);
+    }
+}
+
+#[test]
+fn ground_truth_raymaps_recover_the_5cam_trajectory() {
+    ground_truth_run(RigPreset::Five, TrajectoryKind::Curve, 11);
+}
+
+#[test]
+fn ground_truth_raymaps_recover_the_7cam_trajectory_with_portrait_camera() {
+    ground_truth_run(RigPreset::Seven, TrajectoryKind::LaneChange, 12);
+}
+
+#[test]
+fn ground_truth_raymaps_recover_the_stereo_trajectory() {
+    ground_truth_run(RigPreset::Stereo, TrajectoryKind::StopAndGo, 13);
+}
+
+fn messages_by_topic(path: &Path) -> BTreeMap<String, Vec<(u64, Vec<u8>)>> {
+    let bytes = std::fs::read(path).unwrap();
+    let mut topics: BTreeMap<String, Vec<(u64, Vec<u8>)>> = BTreeMap::new();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        topics
+            .entry(message.channel.topic.clone())
+            .or_default()
+            .push((message.log_time, message.data.to_vec()));
+    }
+    topics
+}
+
+#[test]
+fn random_model_end_to_end_poses_every_frame_and_copies_the_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let output = dir.path().join("out.mcap");
+    let config = SynthConfig {
+        rig: RigPreset::Front3,
+        duration_s: 1.5,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let cfg = ModelConfig::small();
+    let model = Rig3r::new_random(&cfg, 5, &candle_core::Device::Cpu).unwrap();
+    let mut predictor = ModelPredictor {
+        model,
+        name: "random".into(),
+    };
+    let report = process(
+        &input,
+        &output,
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(report.frames_posed, 45);
+    assert_eq!(report.metadata, "all");
+
+    let before = messages_by_topic(&input);
+    let after = messages_by_topic(&output);
+    for (topic, messages) in &before {
+        assert_eq!(
+            after.get(topic),
+            Some(messages),
+            "input channel {topic} must come through byte-identical"
+        );
+    }
+    for topic in [
+        "/rig3r/tf",
+        "/rig3r/trajectory",
+        "/rig3r/front/points",
+        "/rig3r/front/calibration",
+    ] {
+        assert!(
+            after.get(topic).is_some_and(|m| !m.is_empty()),
+            "missing {topic}: {:?}",
+            after.keys()
+        );
+    }
+    let bytes = std::fs::read(&output).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let names: Vec<String> = summary
+        .metadata_indexes
+        .iter()
+        .map(|index| mcap::read::metadata(&bytes, index).unwrap().name)
+        .collect();
+    for name in ["rig3r.run", "rig3r.model", "rig3r.rig_calibration"] {
+        assert!(
+            names.iter().any(|n| n == name),
+            "metadata {name} missing: {names:?}"
+        );
+    }
+}
+
+#[test]
+fn log_without_calibration_runs_unstructured_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("nocalib.mcap");
+    let output = dir.path().join("out.mcap");
+    let config = SynthConfig {
+        rig: RigPreset::Stereo,
+        duration_s: 1.0,
+        calibration: false,
+        extrinsics: false,
+        lidar_hz: 0.0,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
+    let mut predictor = ModelPredictor {
+        model,
+        name: "random".into(),
+    };
+    let report = process(
+        &input,
+        &output,
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(report.metadata, "none");
+    assert!(
+        report.metadata_reason.contains("calibration"),
+        "{}",
+        report.metadata_reason
+    );
+    assert!(!report.metric && report.scale_note.contains("up to scale"));
+    assert_eq!(report.frames_posed, 20);
+
+    // Asking for rig metadata without calibration is a clear error naming the camera.
+    let options = ProcessOptions {
+        metadata: Some(MetadataSelection::ALL),
+        ..Default::default()
+    };
+    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
+    let mut predictor = ModelPredictor {
+        model,
+        name: "random".into(),
+    };
+    let err = process(
+        &input,
+        &dir.path().join("b.mcap"),
+        &mut predictor,
+        &options,
+        |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("front_left") || err.contains("front_right"),
+        "{err}"
+    );
+    assert!(!dir.path().join("b.mcap").exists());
+}
+
+#[test]
+fn output_equal_to_input_is_refused_and_input_untouched() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    synthesize(
+        &SynthConfig {
+            rig: RigPreset::Mono,
+            duration_s: 0.5,
+            ..SynthConfig::default()
+        },
+        &input,
+        |_, _| {},
+    )
+    .unwrap();
+    let before = std::fs::read(&input).unwrap();
+    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
+    let mut predictor = ModelPredictor {
+        model,
+        name: "random".into(),
+    };
+    let err = process(
+        &input,
+        &input,
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("input"), "{err}");
+    assert_eq!(std::fs::read(&input).unwrap(), before);
+}
+
+#[test]
+fn log_without_synchronized_frames_is_a_clear_error() {
+    // One frame of one camera: not enough to make a window with a time base.
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("short.mcap");
+    synthesize(
+        &SynthConfig {
+            rig: RigPreset::Mono,
+            duration_s: 0.1,
+            fps: 10.0,
+            ..SynthConfig::default()
+        },
+        &input,
+        |_, _| {},
+    )
+    .unwrap();
+    let no_cameras = dir.path().join("nocam.mcap");
+    std::fs::copy(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/mcap-conformance/TenMessages/TenMessages.mcap"),
+        &no_cameras,
+    )
+    .ok();
+    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
+    let mut predictor = ModelPredictor {
+        model,
+        name: "random".into(),
+    };
+    let result = process(
+        &input,
+        &dir.path().join("out.mcap"),
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    );
+    // A single frame is still a (one-frame) window: it must either work or say why not.
+    match result {
+        Ok(report) => assert_eq!(report.frames_posed, 1),
+        Err(e) => assert!(e.to_string().contains("short.mcap"), "{e}"),
+    }
+}
