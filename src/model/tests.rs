@@ -412,3 +412,21 @@ fn varmap_copy_builds_the_same_model() {
     );
     assert!(diff < 1e-4, "max difference {diff}");
 }
+
+/// Forward benchmark of the small preset (24 frames); run in release:
+/// `cargo test --release --lib model::tests::bench_small_forward -- --ignored --nocapture`
+/// (set RIG3R_BENCH_LARGE_FRAMES=2 to include the large preset).
+#[test]
+#[ignore]
+fn bench_small_forward() {
+    tune_allocator();
+    let large_frames = std::env::var("RIG3R_BENCH_LARGE_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok());
+    let options = BenchOptions {
+        large_frames,
+        ..BenchOptions::default()
+    };
+    let report = bench_forward(&options, &Device::Cpu).expect("bench");
+    println!("{report}");
+}
