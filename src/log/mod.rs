@@ -681,8 +681,8 @@ impl ScanState {
 ///
 /// A reader thread walks the MCAP stream and unwraps image messages into
 /// batches while the rayon pool decodes the previous batch, so reading and
-/// decompression overlap pixel decoding. At most two batches wait in the
-/// channel, which bounds memory.
+/// decompression overlap pixel decoding. One batch waits in the channel and
+/// one is decoded, each bounded by `BATCH_DECODED_BYTES`, which bounds memory.
 pub struct FrameIter {
     path: PathBuf,
     /// (expected width, height) per camera, in the order of `LogInfo::cameras`.
@@ -700,15 +700,23 @@ struct Pending {
 }
 
 /// The reader thread's loop: route image messages to cameras and send them in batches.
+/// Decoded pixels one batch may hold: batches of small images are long (each decode is only
+/// tens of microseconds, so waking the pool per few frames would cost more than decoding),
+/// batches of large images short (memory stays bounded).
+const BATCH_DECODED_BYTES: u64 = 16 << 20;
+const BATCH_MAX_FRAMES: usize = 256;
+
 fn read_batches(
     mut stream: Stream,
     topics: Vec<String>,
-    batch: usize,
+    frame_bytes: Vec<u64>,
     sender: std::sync::mpsc::SyncSender<Vec<Pending>>,
 ) {
+    let min_frames = rayon::current_num_threads().max(1) * 2;
+    let mut batch_bytes = 0u64;
     let mut routes: HashMap<u16, Option<(usize, ChannelKind, WireEncoding)>> = HashMap::new();
     let mut counters: HashMap<u16, u64> = HashMap::new();
-    let mut pending: Vec<Pending> = Vec::with_capacity(batch);
+    let mut pending: Vec<Pending> = Vec::new();
     // The scan already warned about damage; the frame stream just ends at the first error.
     while let Some(Ok(message)) = stream.next() {
         let channel = &message.channel;
@@ -741,8 +749,12 @@ fn read_batches(
             log_time_ns: message.log_time,
             payload: messages::decode_image(kind, wire, &message.data),
         });
-        if pending.len() == batch {
-            let full = std::mem::replace(&mut pending, Vec::with_capacity(batch));
+        batch_bytes += frame_bytes.get(camera).copied().unwrap_or(0);
+        let full = pending.len() >= BATCH_MAX_FRAMES
+            || (pending.len() >= min_frames && batch_bytes >= BATCH_DECODED_BYTES);
+        if full {
+            batch_bytes = 0;
+            let full = std::mem::take(&mut pending);
             if sender.send(full).is_err() {
                 // The consumer stopped listening: stop reading.
                 return;
@@ -757,9 +769,19 @@ fn read_batches(
 impl FrameIter {
     fn new(path: &Path, stream: Stream, cameras: &[CameraStream]) -> FrameIter {
         let topics: Vec<String> = cameras.iter().map(|c| c.topic.clone()).collect();
-        let batch = rayon::current_num_threads().max(1) * 4;
-        let (sender, batches) = std::sync::mpsc::sync_channel(2);
-        std::thread::spawn(move || read_batches(stream, topics, batch, sender));
+        // RGB8 bytes of one decoded frame per camera (a guess of 1 MB when the size is unknown).
+        let frame_bytes: Vec<u64> = cameras
+            .iter()
+            .map(|c| {
+                if c.width == 0 {
+                    1 << 20
+                } else {
+                    c.width as u64 * c.height as u64 * 3
+                }
+            })
+            .collect();
+        let (sender, batches) = std::sync::mpsc::sync_channel(1);
+        std::thread::spawn(move || read_batches(stream, topics, frame_bytes, sender));
         FrameIter {
             path: path.to_path_buf(),
             sizes: cameras.iter().map(|c| (c.width, c.height)).collect(),
