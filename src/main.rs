@@ -12,7 +12,7 @@ use rig3r::synth::{RigPreset, SynthConfig, TrajectoryKind};
     name = "rig3r",
     version,
     about = "Rig3R multi-camera reconstruction for MCAP drive logs",
-    after_help = "Examples:\n  rig3r inspect sample-logs/5cam-15s.mcap\n  rig3r synth --rig 5cam --seed 1 --duration 15 -o drive.mcap\n  rig3r bench demux sample-logs/5cam-15s.mcap"
+    after_help = "Examples:\n  rig3r inspect sample-logs/5cam-15s.mcap\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --random-weights\n  rig3r synth --rig 5cam --seed 1 --duration 15 -o drive.mcap\n  rig3r bench demux sample-logs/5cam-15s.mcap"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -83,7 +83,7 @@ enum Command {
     },
     /// Run Rig3R over a drive log and write poses, pointmaps and the rig calibration as MCAP.
     #[command(
-        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
+        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --random-weights --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
     )]
     Process {
         log: PathBuf,

@@ -151,7 +151,6 @@ impl LogInfo {
     /// Largest spread of camera timestamps within one trigger (nearest frames of each camera
     /// to each reference frame), in ns. None with fewer than two cameras.
     pub fn max_camera_skew_ns(&self) -> Option<u64> {
-        let reference = self.cameras.first()?;
         if self.cameras.len() < 2 {
             return None;
         }
@@ -176,7 +175,6 @@ impl LogInfo {
             }
             worst = worst.max(hi - lo);
         }
-        let _ = reference;
         Some(worst)
     }
 
