@@ -1,0 +1,230 @@
+//! A whole training run as the CLI drives it: output directory, loss CSV and
+//! plot, periodic checkpoints, and samples rendered one step ahead on a
+//! second thread while the current step trains.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::mpsc;
+use std::sync::Arc;
+use std::time::Instant;
+
+use candle_core::Device;
+
+use super::config::TrainConfig;
+use super::loss::LossValues;
+use super::plot::write_loss_plot;
+use super::sample::{SampleSource, SynthSource, TrainingSample};
+use super::trainer::{
+    checkpoint_name, list_checkpoints, read_checkpoint_state, resolve_checkpoint, samples_for_step,
+    StepRecord, Trainer,
+};
+use super::TrainError;
+use crate::model::ModelConfig;
+
+pub const LOSS_CSV: &str = "loss.csv";
+pub const LOSS_PNG: &str = "loss.png";
+pub const MODEL_DIR: &str = "model";
+
+/// What `rig3r train` asks for.
+#[derive(Debug, Clone)]
+pub struct TrainOptions {
+    /// Run directory: checkpoint-*/, loss.csv, loss.png, model/.
+    pub out: PathBuf,
+    /// A checkpoint directory, or a run directory (its newest checkpoint).
+    /// The checkpoint's configs are used; `config` and `model` are ignored.
+    pub resume: Option<PathBuf>,
+    /// Replaces the total step count (fresh runs: `config.steps`).
+    pub steps: Option<u64>,
+    pub config: TrainConfig,
+    pub model: ModelConfig,
+}
+
+/// What a run did.
+#[derive(Debug, Clone)]
+pub struct TrainSummary {
+    pub first_step: u64,
+    pub last_step: u64,
+    pub last_loss: Option<LossValues>,
+    pub samples_per_s: f64,
+    pub model_dir: PathBuf,
+}
+
+/// Progress of one step for the caller to print.
+#[derive(Debug, Clone, Copy)]
+pub struct StepProgress {
+    pub record: StepRecord,
+    pub total_steps: u64,
+    /// Samples per second of wall time over this step, waiting included.
+    pub samples_per_s: f64,
+}
+
+fn io_error(path: &Path, source: std::io::Error) -> TrainError {
+    TrainError::Io {
+        path: path.display().to_string(),
+        source,
+    }
+}
+
+/// Rows of an existing loss.csv up to `max_step` (a resumed run rewrites
+/// the rest); malformed rows are skipped.
+fn read_loss_csv(path: &Path, max_step: u64) -> Vec<StepRecord> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Vec::new();
+    };
+    text.lines()
+        .skip(1)
+        .filter_map(|line| {
+            let f: Vec<f64> = line
+                .split(',')
+                .map(|v| v.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .ok()?;
+            if f.len() != 8 {
+                return None;
+            }
+            Some(StepRecord {
+                step: f[0] as u64,
+                lr: f[1],
+                loss: LossValues {
+                    total: f[2],
+                    pointmap: f[3],
+                    pose: f[4],
+                    rig: f[5],
+                },
+                grad_norm: f[6],
+                seconds: f[7],
+            })
+        })
+        .filter(|r| r.step <= max_step)
+        .collect()
+}
+
+fn write_loss_csv(path: &Path, records: &[StepRecord]) -> Result<(), TrainError> {
+    let mut text = String::from(StepRecord::CSV_HEADER);
+    text.push('\n');
+    for r in records {
+        text.push_str(&r.csv_row());
+        text.push('\n');
+    }
+    std::fs::write(path, text).map_err(|e| io_error(path, e))
+}
+
+/// Deletes all but the newest `keep` checkpoints (0 keeps all).
+fn prune_checkpoints(run_dir: &Path, keep: usize) -> Result<(), TrainError> {
+    if keep == 0 {
+        return Ok(());
+    }
+    let found = list_checkpoints(run_dir)?;
+    let excess = found.len().saturating_sub(keep);
+    for (_, path) in found.into_iter().take(excess) {
+        std::fs::remove_dir_all(&path).map_err(|e| io_error(&path, e))?;
+    }
+    Ok(())
+}
+
+/// Trains until the configured step count, writing everything under
+/// `options.out`; `on_step` sees every step.
+pub fn run_training(
+    options: &TrainOptions,
+    mut on_step: impl FnMut(&StepProgress),
+) -> Result<TrainSummary, TrainError> {
+    let device = Device::Cpu;
+    let out = &options.out;
+    std::fs::create_dir_all(out).map_err(|e| io_error(out, e))?;
+    let mut trainer = match &options.resume {
+        Some(path) => {
+            let checkpoint = resolve_checkpoint(path)?;
+            let state = read_checkpoint_state(&checkpoint)?;
+            let source = synth_source(&state.train_config, &state.model_config);
+            tracing::info!("resuming {} at step {}", checkpoint.display(), state.step);
+            Trainer::resume(&checkpoint, source, options.steps, &device)?
+        }
+        None => {
+            let mut config = options.config.clone();
+            if let Some(steps) = options.steps {
+                config.steps = steps;
+            }
+            let source = synth_source(&config, &options.model);
+            Trainer::new(config, options.model.clone(), source, &device)?
+        }
+    };
+    tracing::info!("training on {}", trainer.source().describe());
+    let config = trainer.config().clone();
+    let first_step = trainer.step();
+    let csv_path = out.join(LOSS_CSV);
+    let mut records = read_loss_csv(&csv_path, first_step);
+    write_loss_csv(&csv_path, &records)?;
+    let mut csv = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&csv_path)
+        .map_err(|e| io_error(&csv_path, e))?;
+
+    // Samples are pure functions of (seed, step): rendering them ahead on
+    // another thread changes timing only, never the result.
+    let (sender, receiver) = mpsc::sync_channel::<Result<Vec<TrainingSample>, TrainError>>(2);
+    let producer = {
+        let source = trainer.source().clone();
+        let config = config.clone();
+        std::thread::spawn(move || {
+            for step in first_step..config.steps {
+                let samples = samples_for_step(source.as_ref(), &config, step);
+                if sender.send(samples).is_err() {
+                    break;
+                }
+            }
+        })
+    };
+
+    let started = Instant::now();
+    let mut last_loss = None;
+    let mut last_tick = Instant::now();
+    while trainer.step() < config.steps {
+        let samples = receiver
+            .recv()
+            .map_err(|_| TrainError::Sample("the sample thread stopped".into()))??;
+        let record = trainer.train_step(&samples)?;
+        writeln!(csv, "{}", record.csv_row()).map_err(|e| io_error(&csv_path, e))?;
+        records.push(record);
+        last_loss = Some(record.loss);
+        let now = Instant::now();
+        let samples_per_s =
+            config.samples_per_step as f64 / now.duration_since(last_tick).as_secs_f64().max(1e-9);
+        last_tick = now;
+        on_step(&StepProgress {
+            record,
+            total_steps: config.steps,
+            samples_per_s,
+        });
+        let step = trainer.step();
+        let due = config.checkpoint_every > 0 && step.is_multiple_of(config.checkpoint_every);
+        if due || step == config.steps {
+            trainer.save_checkpoint(&out.join(checkpoint_name(step)))?;
+            prune_checkpoints(out, config.keep_checkpoints)?;
+            write_loss_plot(&records, &out.join(LOSS_PNG))?;
+            trainer.save_model(&out.join(MODEL_DIR))?;
+        }
+    }
+    drop(receiver);
+    // The producer ends at its next send; its result holds nothing we need.
+    let _ = producer.join();
+    write_loss_plot(&records, &out.join(LOSS_PNG))?;
+    let model_dir = out.join(MODEL_DIR);
+    trainer.save_model(&model_dir)?;
+    let trained = (trainer.step() - first_step) as f64 * config.samples_per_step as f64;
+    Ok(TrainSummary {
+        first_step,
+        last_step: trainer.step(),
+        last_loss,
+        samples_per_s: trained / started.elapsed().as_secs_f64().max(1e-9),
+        model_dir,
+    })
+}
+
+/// The synthetic sample source for a config.
+pub fn synth_source(config: &TrainConfig, model: &ModelConfig) -> Arc<dyn SampleSource> {
+    Arc::new(SynthSource::new(
+        model,
+        config.frames_per_sample,
+        config.synth.clone(),
+    ))
+}

@@ -1,0 +1,485 @@
+//! Fast training tests on a tiny model (32×32 px, patch 8, width 32, 1+1 blocks).
+
+use std::sync::Arc;
+
+use candle_core::{Device, Tensor};
+use nalgebra::{Point3, Vector3};
+
+use super::config::{SynthSampleConfig, TrainConfig, TRAIN_SEED_START};
+use super::run::{run_training, TrainOptions, LOSS_CSV, LOSS_PNG, MODEL_DIR};
+use super::sample::{assemble, MetadataPlan, SampleSource, SynthSource, TrainingSample};
+use super::trainer::{checkpoint_name, list_checkpoints, Trainer};
+use crate::model::{ModelConfig, Rig3r};
+
+fn tiny() -> ModelConfig {
+    ModelConfig {
+        image_height: 32,
+        image_width: 32,
+        patch_size: 8,
+        enc_dim: 32,
+        enc_depth: 1,
+        enc_heads: 2,
+        dec_dim: 32,
+        dec_depth: 1,
+        dec_heads: 2,
+        mlp_ratio: 2,
+        layer_norm_eps: 1e-6,
+        dpt_hooks: [1, 1, 1, 1],
+        dpt_layer_dims: [8, 8, 16, 16],
+        dpt_features: 8,
+        dpt_head_hidden: 4,
+        ray_head_hidden: 16,
+        time_embed_scale: 10.0,
+    }
+}
+
+fn tiny_config(frames: usize) -> TrainConfig {
+    let mut config = TrainConfig {
+        seed: 7,
+        steps: 100,
+        frames_per_sample: frames,
+        ..TrainConfig::default()
+    };
+    config.optimizer.warmup_steps = 2;
+    config.optimizer.lr = 1e-3;
+    config
+}
+
+fn source(config: &TrainConfig) -> SynthSource {
+    SynthSource::new(&tiny(), config.frames_per_sample, config.synth.clone())
+}
+
+fn trainer(config: &TrainConfig) -> Trainer {
+    Trainer::new(
+        config.clone(),
+        tiny(),
+        Arc::new(source(config)),
+        &Device::Cpu,
+    )
+    .expect("trainer")
+}
+
+fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .and_then(|t| t.to_vec1::<f32>())
+        .expect("values")
+        .into_iter()
+        .map(f32::to_bits)
+        .collect()
+}
+
+/// A sample with every metadata field kept or every field dropped.
+fn sample_with_metadata(config: &TrainConfig, step: u64, keep: bool) -> TrainingSample {
+    let source = source(config);
+    let mut rng = SynthSource::rng(config.seed, step, 0);
+    let window = source.render_frames(&mut rng).expect("render");
+    let mut plan = source.metadata_plan(&mut rng, window.frames.len(), 8);
+    plan.keep_camera = keep;
+    plan.keep_time = keep;
+    plan.keep_rig = keep;
+    assemble(&window, &plan, source.height, source.width).expect("assemble")
+}
+
+#[test]
+fn every_parameter_gets_a_nonzero_gradient() {
+    let config = tiny_config(3);
+    let trainer = trainer(&config);
+    // One sample with all metadata and one without, so that the rig
+    // projection and the null embeddings are both on the graph.
+    let samples = [
+        sample_with_metadata(&config, 0, true),
+        sample_with_metadata(&config, 1, false),
+    ];
+    let (loss, grads) = trainer.loss_and_grads(&samples).expect("grads");
+    assert!(loss.total.is_finite());
+    let names = trainer.param_names();
+    let built = Rig3r::new_random(&tiny(), 0, &Device::Cpu).expect("model");
+    assert_eq!(names.len(), built.params().len(), "one Var per parameter");
+    let mut zero = Vec::new();
+    for (name, grad) in names.iter().zip(&grads) {
+        let sum = grad
+            .abs()
+            .and_then(|g| g.sum_all())
+            .and_then(|g| g.to_scalar::<f32>())
+            .expect("grad sum");
+        if !(sum > 0.0 && sum.is_finite()) {
+            zero.push(format!("{name}: {sum}"));
+        }
+    }
+    assert!(zero.is_empty(), "parameters without gradient: {zero:?}");
+}
+
+#[test]
+fn a_few_steps_reduce_the_loss_on_a_fixed_sample() {
+    let mut config = tiny_config(3);
+    config.optimizer.warmup_steps = 0;
+    config.optimizer.lr = 2e-3;
+    config.optimizer.max_grad_norm = 0.0;
+    let mut trainer = trainer(&config);
+    let batch = [sample_with_metadata(&config, 3, true)];
+    let first = trainer.train_step(&batch).expect("step").loss.total;
+    let mut last = first;
+    for _ in 0..24 {
+        last = trainer.train_step(&batch).expect("step").loss.total;
+    }
+    assert!(
+        last < first * 0.7,
+        "loss went from {first} to {last} on a fixed sample"
+    );
+}
+
+#[test]
+fn checkpoint_resume_continues_bit_identically() {
+    let config = tiny_config(3);
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut straight = trainer(&config);
+    let mut records = Vec::new();
+    for _ in 0..4 {
+        records.push(straight.step_once().expect("step"));
+    }
+
+    let mut first_half = trainer(&config);
+    for record in &records[..2] {
+        let again = first_half.step_once().expect("step");
+        assert_eq!(again.loss, record.loss, "same seed, same step");
+    }
+    let checkpoint = dir.path().join(checkpoint_name(2));
+    first_half.save_checkpoint(&checkpoint).expect("save");
+    drop(first_half);
+
+    let mut resumed = Trainer::resume(&checkpoint, Arc::new(source(&config)), None, &Device::Cpu)
+        .expect("resume");
+    assert_eq!(resumed.step(), 2);
+    for record in &records[2..] {
+        let again = resumed.step_once().expect("step");
+        assert_eq!(again.step, record.step);
+        assert_eq!(again.lr.to_bits(), record.lr.to_bits());
+        assert_eq!(again.loss.total.to_bits(), record.loss.total.to_bits());
+        assert_eq!(again.loss, record.loss);
+        assert_eq!(again.grad_norm.to_bits(), record.grad_norm.to_bits());
+    }
+    let (a, b) = (straight.weights(), resumed.weights());
+    assert_eq!(a.len(), b.len());
+    for (name, tensor) in &a {
+        assert_eq!(bits(tensor), bits(&b[name]), "weights of {name} differ");
+    }
+    for (p, q) in straight
+        .optimizer()
+        .params
+        .iter()
+        .zip(&resumed.optimizer().params)
+    {
+        assert_eq!(bits(&p.m), bits(&q.m), "first moment of {}", p.name);
+        assert_eq!(bits(&p.v), bits(&q.v), "second moment of {}", p.name);
+    }
+}
+
+#[test]
+fn samples_are_pure_functions_of_seed_and_step() {
+    let config = tiny_config(4);
+    let source = source(&config);
+    let a = source.sample(3, 11, 0).expect("sample");
+    let b = source.sample(3, 11, 0).expect("sample");
+    assert_eq!(a.images, b.images);
+    assert_eq!(a.pointmap, b.pointmap);
+    assert_eq!(a.metadata, b.metadata);
+    let c = source.sample(3, 12, 0).expect("sample");
+    assert_ne!(a.images, c.images);
+}
+
+fn transform_point(
+    new_from_old: &nalgebra::Isometry3<f64>,
+    p: &[f32],
+    old_scale: f64,
+    new_scale: f64,
+) -> Vector3<f64> {
+    let metric = Point3::new(p[0] as f64, p[1] as f64, p[2] as f64) * old_scale;
+    (new_from_old * metric).coords / new_scale
+}
+
+#[test]
+fn targets_follow_the_reordering() {
+    let config = tiny_config(6);
+    let source = source(&config);
+    // Find a window with several cameras so that the rig frame moves too.
+    let mut found = None;
+    for step in 0..40 {
+        let mut rng = SynthSource::rng(1, step, 0);
+        let window = source.render_frames(&mut rng).expect("render");
+        let cameras: std::collections::BTreeSet<usize> =
+            window.frames.iter().map(|f| f.info.camera).collect();
+        if cameras.len() >= 2 {
+            found = Some((window, rng));
+            break;
+        }
+    }
+    let (window, mut rng) = found.expect("a multi-camera window in 40 tries");
+    let n = window.frames.len();
+    let plan = source.metadata_plan(&mut rng, n, 8);
+    let plan = MetadataPlan {
+        keep_camera: true,
+        keep_time: true,
+        keep_rig: true,
+        ..plan
+    };
+    let a = assemble(&window, &plan, source.height, source.width).expect("a");
+    // Reverse, with a frame of another camera first.
+    let mut reordered = window.clone();
+    reordered.frames.reverse();
+    let first_other = reordered
+        .frames
+        .iter()
+        .position(|f| f.info.camera != window.frames[0].info.camera)
+        .expect("other camera");
+    reordered.frames.swap(0, first_other);
+    let b = assemble(&reordered, &plan, source.height, source.width).expect("b");
+    assert_eq!(a.mean_depth, b.mean_depth, "z̄ does not depend on the order");
+
+    let pixels = source.height * source.width;
+    let ref_a = a.frames[0].world_from_cam;
+    let ref_b = b.frames[0].world_from_cam;
+    let b_from_a = ref_b.inverse() * ref_a;
+    let rig_b_from_rig_a = b.frames[0].base_from_cam.inverse() * a.frames[0].base_from_cam;
+    let z = a.mean_depth;
+    let mut checked_points = 0;
+    for (j, frame_b) in b.frames.iter().enumerate() {
+        let i = a
+            .frames
+            .iter()
+            .position(|f| f == frame_b)
+            .expect("same frame");
+        // Masks and images move with the frame.
+        assert_eq!(
+            a.point_mask[i * pixels..(i + 1) * pixels],
+            b.point_mask[j * pixels..(j + 1) * pixels]
+        );
+        assert_eq!(
+            a.images[i * 3 * pixels..(i + 1) * 3 * pixels],
+            b.images[j * 3 * pixels..(j + 1) * 3 * pixels]
+        );
+        for k in 0..pixels {
+            if b.point_mask[j * pixels + k] == 0.0 {
+                continue;
+            }
+            let pa = &a.pointmap[(i * pixels + k) * 3..(i * pixels + k) * 3 + 3];
+            let pb = &b.pointmap[(j * pixels + k) * 3..(j * pixels + k) * 3 + 3];
+            let expected = transform_point(&b_from_a, pa, z, z);
+            let got = Vector3::new(pb[0] as f64, pb[1] as f64, pb[2] as f64);
+            assert!(
+                (expected - got).norm() < 1e-4 * (1.0 + got.norm()),
+                "{expected} vs {got}"
+            );
+            // Points lie on their frame's pose ray, in front of the centre.
+            let c = &b.pose_centres[j * 3..j * 3 + 3];
+            let d = &b.pose_directions[(j * pixels + k) * 3..(j * pixels + k) * 3 + 3];
+            let to_point = got - Vector3::new(c[0] as f64, c[1] as f64, c[2] as f64);
+            let dir = Vector3::new(d[0] as f64, d[1] as f64, d[2] as f64);
+            assert!(to_point.cross(&dir).norm() < 1e-4 * (1.0 + to_point.norm()));
+            assert!(to_point.dot(&dir) > 0.0);
+            checked_points += 1;
+        }
+        // Pose centres and rig directions follow the new reference.
+        let ca = &a.pose_centres[i * 3..i * 3 + 3];
+        let expected = transform_point(&b_from_a, ca, z, z);
+        let cb = &b.pose_centres[j * 3..j * 3 + 3];
+        assert!((expected - Vector3::new(cb[0] as f64, cb[1] as f64, cb[2] as f64)).norm() < 1e-5);
+        let da = &a.rig_directions[i * pixels * 3..i * pixels * 3 + 3];
+        let db = &b.rig_directions[j * pixels * 3..j * pixels * 3 + 3];
+        let expected =
+            rig_b_from_rig_a.rotation * Vector3::new(da[0] as f64, da[1] as f64, da[2] as f64);
+        assert!((expected - Vector3::new(db[0] as f64, db[1] as f64, db[2] as f64)).norm() < 1e-5);
+        // Time is relative to the reference frame.
+        let t = b.metadata[j].time_s.expect("time kept");
+        assert!((t - (frame_b.time_s - b.frames[0].time_s)).abs() < 1e-12);
+    }
+    assert!(checked_points > 0);
+    // The reference: identity pose, zero centre, time 0, label 0.
+    assert_eq!(&b.pose_centres[..3], &[0.0, 0.0, 0.0]);
+    assert_eq!(&b.rig_centres[..3], &[0.0, 0.0, 0.0]);
+    assert_eq!(b.metadata[0].time_s, Some(0.0));
+    assert_eq!(b.metadata[0].frame_index, 0);
+    // Frames of the reference camera have the identity rig raymap.
+    for (j, frame) in b.frames.iter().enumerate() {
+        if frame.camera == b.frames[0].camera {
+            assert_eq!(&b.rig_centres[j * 3..j * 3 + 3], &[0.0, 0.0, 0.0]);
+            let pixel = &b.rig_directions[j * pixels * 3..j * pixels * 3 + 3];
+            let ray = frame.model_intrinsics.pixel_ray(0, 0);
+            assert!(
+                (ray - Vector3::new(pixel[0] as f64, pixel[1] as f64, pixel[2] as f64)).norm()
+                    < 1e-6
+            );
+        }
+    }
+}
+
+#[test]
+fn labels_dropout_and_shuffle_respect_the_invariants() {
+    let config = tiny_config(5);
+    let source = source(&config);
+    let (mut dropped, mut kept) = ([0usize; 3], [0usize; 3]);
+    let mut reference_not_first_slot = 0;
+    let samples = 24;
+    for step in 0..samples {
+        let sample = source.sample(5, step, 0).expect("sample");
+        assert!(
+            sample.scene_seed >= TRAIN_SEED_START,
+            "eval seeds are held out"
+        );
+        let n = sample.frame_count();
+        assert_eq!(n, config.frames_per_sample);
+        let labels: Vec<usize> = sample.metadata.iter().map(|m| m.frame_index).collect();
+        assert_eq!(labels[0], 0);
+        let mut unique = labels.clone();
+        unique.sort_unstable();
+        unique.dedup();
+        assert_eq!(unique.len(), n, "frame labels repeat: {labels:?}");
+        assert!(labels.iter().all(|&l| l < config.synth.label_range));
+        // Camera ids: one label per physical camera, distinct across cameras.
+        for (a, fa) in sample.frames.iter().enumerate() {
+            for (b, fb) in sample.frames.iter().enumerate() {
+                let (ia, ib) = (sample.metadata[a].camera_id, sample.metadata[b].camera_id);
+                if fa.camera == fb.camera {
+                    assert_eq!(ia, ib);
+                } else if ia.is_some() {
+                    assert_ne!(ia, ib);
+                }
+            }
+        }
+        // Dropout is per sample: a field is on every frame or on none.
+        let fields = [
+            sample
+                .metadata
+                .iter()
+                .filter(|m| m.camera_id.is_some())
+                .count(),
+            sample
+                .metadata
+                .iter()
+                .filter(|m| m.time_s.is_some())
+                .count(),
+            sample
+                .metadata
+                .iter()
+                .filter(|m| m.rig_raymap.is_some())
+                .count(),
+        ];
+        for (k, count) in fields.iter().enumerate() {
+            assert!(*count == 0 || *count == n);
+            if *count == 0 {
+                dropped[k] += 1;
+            } else {
+                kept[k] += 1;
+            }
+        }
+        let first = &sample.frames[0];
+        if first.camera != 0 || first.timestep != 0 {
+            reference_not_first_slot += 1;
+        }
+        // Masks: points only where rays are, and the letterbox pads.
+        for (p, r) in sample.point_mask.iter().zip(&sample.ray_mask) {
+            assert!(*p <= *r);
+        }
+    }
+    for k in 0..3 {
+        assert!(
+            dropped[k] > 0 && kept[k] > 0,
+            "field {k}: dropped {dropped:?} kept {kept:?}"
+        );
+    }
+    assert!(
+        reference_not_first_slot > samples as usize / 3,
+        "the reference frame should vary: {reference_not_first_slot} of {samples}"
+    );
+}
+
+#[test]
+fn learning_rate_warms_up_then_decays() {
+    let mut config = TrainConfig {
+        steps: 100,
+        ..TrainConfig::default()
+    };
+    config.optimizer.warmup_steps = 10;
+    config.optimizer.lr = 1e-3;
+    config.optimizer.min_lr_ratio = 0.1;
+    assert!((config.learning_rate(0) - 1e-4).abs() < 1e-12);
+    assert!((config.learning_rate(9) - 1e-3).abs() < 1e-12);
+    assert!((config.learning_rate(10) - 1e-3).abs() < 1e-12);
+    assert!((config.learning_rate(100) - 1e-4).abs() < 1e-12);
+    assert!(config.learning_rate(50) < config.learning_rate(20));
+    let json = config.to_json();
+    assert_eq!(TrainConfig::from_json(&json).expect("json"), config);
+}
+
+#[test]
+fn run_writes_outputs_and_resumes_the_csv() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut config = tiny_config(2);
+    config.checkpoint_every = 2;
+    config.keep_checkpoints = 2;
+    let options = TrainOptions {
+        out: dir.path().to_path_buf(),
+        resume: None,
+        steps: Some(3),
+        config,
+        model: tiny(),
+    };
+    let mut seen = 0;
+    let summary = run_training(&options, |_| seen += 1).expect("run");
+    assert_eq!((seen, summary.last_step), (3, 3));
+    let steps: Vec<u64> = list_checkpoints(dir.path())
+        .expect("list")
+        .into_iter()
+        .map(|(s, _)| s)
+        .collect();
+    assert_eq!(steps, vec![2, 3]);
+    assert!(dir.path().join(LOSS_PNG).is_file());
+    let csv = std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv");
+    assert_eq!(csv.lines().count(), 4);
+
+    // The model directory loads, and its fused forward matches training's.
+    let model = Rig3r::load_dir(&dir.path().join(MODEL_DIR), &Device::Cpu).expect("load");
+    assert_eq!(model.config(), &tiny());
+
+    // Resume from the step-2 checkpoint: row 3 is recomputed identically.
+    let resumed = TrainOptions {
+        resume: Some(dir.path().join(checkpoint_name(2))),
+        steps: Some(4),
+        ..options
+    };
+    run_training(&resumed, |_| {}).expect("resume");
+    let csv2 = std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv");
+    let rows: Vec<&str> = csv2.lines().collect();
+    assert_eq!(rows.len(), 5);
+    let strip_time = |row: &str| row.rsplit_once(',').map(|(a, _)| a.to_string());
+    for (old, new) in csv.lines().zip(&rows) {
+        assert_eq!(strip_time(old), strip_time(new));
+    }
+}
+
+#[test]
+fn saved_model_matches_the_trained_weights() {
+    let config = tiny_config(2);
+    let mut trainer = trainer(&config);
+    trainer.step_once().expect("step");
+    let dir = tempfile::tempdir().expect("tempdir");
+    trainer.save_model(dir.path()).expect("save");
+    let loaded = Rig3r::load_dir(dir.path(), &Device::Cpu).expect("load");
+    let sample = trainer.next_samples().expect("samples").remove(0);
+    let input = sample.to_input(&Device::Cpu).expect("input");
+    let a = trainer.model().forward(&input).expect("forward");
+    let b = loaded.forward(&input).expect("forward");
+    let diff = (a.pointmap - b.pointmap)
+        .and_then(|d| d.abs())
+        .and_then(|d| d.max_all())
+        .and_then(|d| d.to_scalar::<f32>())
+        .expect("diff");
+    assert!(diff < 1e-3, "max pointmap difference {diff}");
+}
+
+#[test]
+fn synth_config_defaults_are_valid() {
+    let config = TrainConfig::default();
+    config.validate().expect("valid");
+    assert_eq!(config.synth, SynthSampleConfig::default());
+    assert_eq!(config.synth.metadata_dropout, 0.5);
+}
