@@ -217,7 +217,7 @@ pub fn decode_calibration(enc: WireEncoding, bytes: &[u8]) -> Result<Calibration
 fn isometry(t: [f64; 3], q: [f64; 4]) -> Result<Isometry3<f64>, String> {
     let [x, y, z, w] = q;
     let norm = (x * x + y * y + z * z + w * w).sqrt();
-    if !(norm.is_finite() && norm > 1e-9) || !t.iter().all(|v| v.is_finite()) {
+    if !(norm.is_finite() && norm > 1e-9 && t.iter().all(|v| v.is_finite())) {
         return Err(format!(
             "invalid transform (translation {t:?}, rotation {q:?})"
         ));
