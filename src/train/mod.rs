@@ -32,7 +32,7 @@ pub use config::{
     TRAIN_SEED_START,
 };
 pub use loss::{compute_losses, LossValues, Losses, Targets};
-pub use run::{run_training, StepProgress, TrainOptions, TrainSummary};
+pub use run::{run_training, StepProgress, TrainFlags, TrainOptions, TrainSummary};
 pub use sample::{SampleSource, SynthSource, TrainingSample};
 pub use trainer::{CheckpointState, StepRecord, Trainer};
 

@@ -228,3 +228,98 @@ pub fn synth_source(config: &TrainConfig, model: &ModelConfig) -> Arc<dyn Sample
         config.synth.clone(),
     ))
 }
+
+/// The `rig3r train` flags, turned into [`TrainOptions`] by [`TrainFlags::options`].
+#[derive(Debug, Clone)]
+pub struct TrainFlags {
+    pub out: PathBuf,
+    pub resume: Option<PathBuf>,
+    pub steps: Option<u64>,
+    pub frames_per_sample: usize,
+    pub lr: f64,
+    pub seed: u64,
+    /// Preset name (`small`, `large`) or a path to a model config.json.
+    pub model: String,
+    /// A TrainConfig JSON file; the flags override its fields.
+    pub train_config: Option<PathBuf>,
+}
+
+impl TrainFlags {
+    pub fn options(&self) -> Result<TrainOptions, TrainError> {
+        let mut config = match &self.train_config {
+            Some(path) => {
+                let text = std::fs::read_to_string(path).map_err(|e| io_error(path, e))?;
+                TrainConfig::from_json(&text)
+                    .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?
+            }
+            None => TrainConfig::default(),
+        };
+        config.frames_per_sample = self.frames_per_sample;
+        config.optimizer.lr = self.lr;
+        config.seed = self.seed;
+        config.validate()?;
+        let model = match ModelConfig::preset(&self.model) {
+            Ok(model) => model,
+            Err(_) if Path::new(&self.model).is_file() => {
+                let path = Path::new(&self.model);
+                let text = std::fs::read_to_string(path).map_err(|e| io_error(path, e))?;
+                ModelConfig::from_json(&text)
+                    .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?
+            }
+            Err(e) => {
+                return Err(TrainError::Config(format!(
+                    "--config {}: {e}, and no such config file",
+                    self.model
+                )))
+            }
+        };
+        Ok(TrainOptions {
+            out: self.out.clone(),
+            resume: self.resume.clone(),
+            steps: self.steps,
+            config,
+            model,
+        })
+    }
+}
+
+impl StepProgress {
+    /// One log line: step, learning rate, loss terms, gradient norm, speed.
+    pub fn line(&self) -> String {
+        let r = &self.record;
+        format!(
+            "step {:>6}/{} lr {:.2e} loss {:.4} (pmap {:.4} pose {:.4} rig {:.4}) |g| {:.3} {:.3} s/step {:.2} samples/s",
+            r.step,
+            self.total_steps,
+            r.lr,
+            r.loss.total,
+            r.loss.pointmap,
+            r.loss.pose,
+            r.loss.rig,
+            r.grad_norm,
+            r.seconds,
+            self.samples_per_s
+        )
+    }
+}
+
+impl std::fmt::Display for TrainSummary {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "trained steps {}..{} at {:.2} samples/s; model in {}",
+            self.first_step,
+            self.last_step,
+            self.samples_per_s,
+            self.model_dir.display()
+        )?;
+        if let Some(loss) = &self.last_loss {
+            write!(
+                f,
+                "; last loss {:.4} (pmap {:.4} pose {:.4} rig {:.4})",
+                loss.total, loss.pointmap, loss.pose, loss.rig
+            )?;
+        }
+        Ok(())
+    }
+}

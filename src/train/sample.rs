@@ -509,7 +509,9 @@ pub fn assemble(
             },
             // Signed seconds from the reference frame, which need not be the
             // earliest after shuffling.
-            time_s: plan.keep_time.then(|| info.time_s - reference.info.time_s),
+            time_s: plan
+                .keep_time
+                .then_some(info.time_s - reference.info.time_s),
             rig_raymap: plan
                 .keep_rig
                 .then(|| Raymap::from_camera(intrinsics, &normalized_rig).to_f32()),

@@ -483,3 +483,39 @@ fn synth_config_defaults_are_valid() {
     assert_eq!(config.synth, SynthSampleConfig::default());
     assert_eq!(config.synth.metadata_dropout, 0.5);
 }
+
+/// Step-time breakdown of the small preset at 8 frames; run in release:
+/// `cargo test --release --lib train::tests::bench_small_step -- --ignored --nocapture`
+#[test]
+#[ignore]
+fn bench_small_step() {
+    use super::loss::{compute_losses, Targets};
+    use std::time::Instant;
+    crate::model::tune_allocator();
+    let config = TrainConfig::default();
+    let model = ModelConfig::small();
+    let source = Arc::new(SynthSource::new(&model, 8, config.synth.clone()));
+    let mut trainer =
+        Trainer::new(config.clone(), model, source.clone(), &Device::Cpu).expect("trainer");
+    for step in 0..4 {
+        let t0 = Instant::now();
+        let sample = source.sample(0, step, 0).expect("sample");
+        let t_sample = t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let input = sample.to_input(&Device::Cpu).expect("input");
+        let targets = Targets::new(&sample, &Device::Cpu).expect("targets");
+        let prediction = trainer.model().forward(&input).expect("forward");
+        let losses = compute_losses(&prediction, &targets, &config.loss).expect("loss");
+        let t_forward = t1.elapsed().as_secs_f64();
+        let t2 = Instant::now();
+        let grads = losses.total.backward().expect("backward");
+        let t_backward = t2.elapsed().as_secs_f64();
+        drop(grads);
+        let t3 = Instant::now();
+        trainer.train_step(&[sample]).expect("step");
+        let t_step = t3.elapsed().as_secs_f64();
+        println!(
+            "sample {t_sample:.3} s, forward+loss {t_forward:.3} s, backward {t_backward:.3} s, full step {t_step:.3} s"
+        );
+    }
+}
