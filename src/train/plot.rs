@@ -1,5 +1,6 @@
 //! Loss curve as a PNG, drawn by hand (axes, grid, polylines) with `image`:
-//! no plotting crate. Colours: total black, pointmap blue, pose red, rig green.
+//! no plotting crate. Colours: total black, pointmap blue, pose red, rig green;
+//! y on a symmetric log scale (see `symlog`), grid at tenths of the range.
 
 use std::path::Path;
 
@@ -55,8 +56,14 @@ fn smooth(values: &[f64], k: usize) -> Vec<f64> {
     out
 }
 
+/// `sign(v) ln(1 + |v|)`: a log scale that keeps the negative values the
+/// `−α log C` term can produce, so early large losses do not flatten the rest.
+fn symlog(v: f64) -> f64 {
+    v.signum() * v.abs().ln_1p()
+}
+
 /// Draws the loss terms against the step; the y range spans the smoothed
-/// curves, with a grid line at every tenth of it and at y = 0 if in range.
+/// curves (symlog), with a grid line at every tenth of it and at y = 0 if in range.
 pub fn render_loss_plot(records: &[StepRecord]) -> RgbImage {
     let mut image = RgbImage::from_pixel(WIDTH, HEIGHT, Rgb([255, 255, 255]));
     let (left, top) = (MARGIN, MARGIN / 2);
@@ -81,7 +88,7 @@ pub fn render_loss_plot(records: &[StepRecord]) -> RgbImage {
         ),
     ]
     .into_iter()
-    .map(|(v, c)| (smooth(&v, window), c))
+    .map(|(v, c)| (smooth(&v, window).into_iter().map(symlog).collect(), c))
     .collect();
     let finite = series
         .iter()
