@@ -4,6 +4,7 @@
 //! one stage with plain data types between stages.
 
 pub mod camera;
+pub mod discovery;
 pub mod eval;
 pub mod geometry;
 pub mod log;

@@ -122,6 +122,30 @@ enum Command {
         #[arg(long)]
         rrd: Option<PathBuf>,
     },
+    /// Score Rig3R against the ground truth of held-out logs: the paper's pose, pointmap,
+    /// metadata-ablation and rig-discovery tables.
+    #[command(
+        after_help = "Examples:\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..7; train on seeds >= 1000."
+    )]
+    Eval {
+        /// Logs with ground truth (ego poses, extrinsics, calibration; lidar for the pointmap table).
+        logs: Vec<PathBuf>,
+        /// Also evaluate the fixed held-out set in this directory, synthesizing missing logs.
+        #[arg(long)]
+        held_out: Option<PathBuf>,
+        /// Model directory (config.json + model.safetensors); default: the shipped model.
+        #[arg(long)]
+        model: Option<PathBuf>,
+        /// Use a randomly initialized `small` model (a floor for the tables).
+        #[arg(long, conflicts_with = "model")]
+        random_weights: bool,
+        /// Use the logs' ground-truth raymaps instead of a model (checks the evaluation itself).
+        #[arg(long, conflicts_with_all = ["model", "random_weights"])]
+        ground_truth_raymaps: bool,
+        /// Print JSON for machines.
+        #[arg(long)]
+        json: bool,
+    },
     /// Benchmarks that print figures and ratios measured in one run.
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -324,6 +348,23 @@ fn run(cli: Cli) -> Result<()> {
                 println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
             }
             Ok(())
+        }
+        Command::Eval {
+            logs,
+            held_out,
+            model,
+            random_weights,
+            ground_truth_raymaps,
+            json,
+        } => {
+            use rig3r::eval::run::PredictorChoice;
+            let predictor = match (model, random_weights, ground_truth_raymaps) {
+                (_, _, true) => PredictorChoice::GroundTruth,
+                (_, true, _) => PredictorChoice::RandomWeights,
+                (Some(dir), _, _) => PredictorChoice::ModelDir(dir),
+                (None, _, _) => PredictorChoice::DefaultModel,
+            };
+            Ok(rig3r::eval::run::run_cli(&logs, held_out.as_deref(), predictor, json)?)
         }
         Command::Bench(BenchCommand::Model {
             small_frames,
