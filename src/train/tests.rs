@@ -84,6 +84,11 @@ fn sample_with_metadata(config: &TrainConfig, step: u64, keep: bool) -> Training
 fn every_parameter_gets_a_nonzero_gradient() {
     let config = tiny_config(3);
     let trainer = trainer(&config);
+    assert_eq!(
+        trainer.model().ops_mode(),
+        crate::model::OpsMode::Differentiable,
+        "fused ops have no backward"
+    );
     // One sample with all metadata and one without, so that the rig
     // projection and the null embeddings are both on the graph.
     let samples = [
