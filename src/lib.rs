@@ -14,4 +14,5 @@ pub mod stitch;
 pub mod out;
 pub mod pipeline;
 pub mod synth;
+pub mod train;
 pub mod util;
