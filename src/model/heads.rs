@@ -25,8 +25,36 @@ fn resize(xs: &Tensor, h: usize, w: usize, mode: OpsMode) -> Result<Tensor> {
         if let Some(ys) = cpu_conv::resize_bilinear_align_corners(xs, h, w)? {
             return Ok(ys);
         }
+        return xs.upsample_bilinear2d(h, w, true);
     }
-    xs.upsample_bilinear2d(h, w, true)
+    // candle 0.11's upsample_bilinear2d has no backward: for training, the
+    // same interpolation as two matmuls with (out x in) weight matrices.
+    let rows = interpolation_matrix(h, cur_h, xs.device())?;
+    let cols_t = interpolation_matrix(w, cur_w, xs.device())?.t()?;
+    rows.broadcast_matmul(&xs.broadcast_matmul(&cols_t)?)
+}
+
+/// Bilinear align_corners weights from `input` to `output` samples along one axis.
+fn interpolation_matrix(
+    output: usize,
+    input: usize,
+    device: &candle_core::Device,
+) -> Result<Tensor> {
+    let mut weights = vec![0f32; output * input];
+    let step = if output > 1 {
+        (input - 1) as f64 / (output - 1) as f64
+    } else {
+        0.0
+    };
+    for o in 0..output {
+        let source = o as f64 * step;
+        let i0 = (source.floor() as usize).min(input - 1);
+        let i1 = (i0 + 1).min(input - 1);
+        let frac = (source - i0 as f64) as f32;
+        weights[o * input + i0] += 1.0 - frac;
+        weights[o * input + i1] += frac;
+    }
+    Tensor::from_vec(weights, (output, input), device)
 }
 
 /// Reassemble stage: project tokens to `out_ch` and resample by a power of two.
