@@ -3,3 +3,4 @@
 //! Chamfer distance, rig ID accuracy and rig mAA.
 
 pub mod metrics;
+pub mod run;

@@ -16,13 +16,14 @@ use std::time::Instant;
 use nalgebra::Isometry3;
 use serde::Serialize;
 
+use crate::discovery::{DiscoveredRig, DiscoveryConfig, RigDiscovery, WindowDiscovery};
 use crate::log::{LogInfo, LogReader};
 use crate::out::{OutputCamera, OutputFrame, OutputWriter, RigPose};
 use crate::rig::{
     reference_camera, MetadataSelection, RigGeometry, RigStream, RigWindow, SyncConfig,
     Synchronizer, WindowConfig, WindowPlan, Windower,
 };
-use crate::stitch::{Stitcher, WindowAlignment, WindowFramePose, WindowPoses};
+use crate::stitch::{PlacedFrame, Stitcher, WindowAlignment, WindowFramePose, WindowPoses};
 pub use calibration::{RigCalibration, RigCalibrationEstimator};
 pub use decode::{decode_window, DecodedFrame, WindowCameras};
 pub use predict::{GroundTruthPredictor, ModelPredictor, WindowPredictor};
@@ -124,6 +125,9 @@ pub struct ProcessReport {
     pub scale_note: String,
     pub alignment: Vec<WindowAlignment>,
     pub rig_calibration: RigCalibration,
+    /// The rig discovered from the predicted rig raymaps, with each frame's camera, when the
+    /// model was not given the rig (metadata without `rig`).
+    pub discovered_rig: Option<DiscoveredRig>,
     pub warnings: Vec<String>,
     pub times: StageTimes,
     pub images_per_s: f64,
@@ -158,13 +162,51 @@ fn world_from_rig(
     })
 }
 
+/// What one window produced, for callers that score or collect results in memory.
+pub struct WindowOutput<'a> {
+    pub window: &'a RigWindow,
+    pub cameras: &'a WindowCameras,
+    /// Frames this window placed in the world (the stitcher's, before the z-up turn).
+    pub placed: &'a [PlacedFrame],
+    /// The turn applied to every placed pose for the output (world = world_from_first · placed).
+    pub world_from_first: Isometry3<f64>,
+    /// Seconds the predictor took on this window.
+    pub model_s: f64,
+    /// This window's rig discovery, when the run discovers the rig.
+    pub discovery: Option<&'a WindowDiscovery>,
+}
+
+/// Receives every window of a run as it completes (see [`process_with_sink`]).
+pub trait WindowSink {
+    fn window(&mut self, output: &WindowOutput<'_>) -> Result<(), PipelineError>;
+}
+
+/// No sink.
+impl WindowSink for () {
+    fn window(&mut self, _: &WindowOutput<'_>) -> Result<(), PipelineError> {
+        Ok(())
+    }
+}
+
 /// Run the whole job. `on_window` is called after each window with (done, estimated total).
 pub fn process(
     input: &Path,
     output: &Path,
     predictor: &mut dyn WindowPredictor,
     options: &ProcessOptions,
+    on_window: impl FnMut(usize, usize),
+) -> Result<ProcessReport, PipelineError> {
+    process_with_sink(input, output, predictor, options, on_window, &mut ())
+}
+
+/// [`process`], also handing every window's decoded cameras and placed frames to `sink`.
+pub fn process_with_sink(
+    input: &Path,
+    output: &Path,
+    predictor: &mut dyn WindowPredictor,
+    options: &ProcessOptions,
     mut on_window: impl FnMut(usize, usize),
+    sink: &mut dyn WindowSink,
 ) -> Result<ProcessReport, PipelineError> {
     let started = Instant::now();
     let mut times = StageTimes::default();
@@ -227,6 +269,8 @@ pub fn process(
         last_rig_timestep: None,
         failures: 0,
         assumed_intrinsics: 0,
+        // Without rig metadata the rig is discovered from the predicted rig raymaps.
+        discovery: (!metadata.rig).then(|| RigDiscovery::new(DiscoveryConfig::default())),
     };
     let mut frame_errors = 0u64;
     let mut frames = reader.frames()?;
@@ -258,6 +302,7 @@ pub fn process(
                 &mut writer,
                 &mut times,
                 &mut warnings,
+                sink,
             )?;
             on_window(state.windows, estimated_windows.max(state.windows));
         }
@@ -297,6 +342,8 @@ pub fn process(
         state
             .calibration
             .estimate(&info.cameras, reference, rig.as_ref(), metric);
+    let camera_names: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
+    let discovered_rig = state.discovery.take().map(|d| d.finish(&camera_names));
     let total_s = started.elapsed().as_secs_f64();
     times.total_s = total_s;
     let mut report = ProcessReport {
@@ -317,6 +364,7 @@ pub fn process(
         scale_note,
         alignment: state.alignment,
         rig_calibration,
+        discovered_rig,
         warnings,
         times: times.clone(),
         images_per_s: 0.0,
@@ -331,7 +379,7 @@ pub fn process(
         }
     }
     let clock = Instant::now();
-    let records = vec![
+    let mut records = vec![
         ("rig3r.run".to_string(), run_record(&report)),
         (
             "rig3r.model".to_string(),
@@ -345,6 +393,17 @@ pub fn process(
             BTreeMap::from([("calibration".to_string(), to_json(&report.rig_calibration))]),
         ),
     ];
+    if let Some(rig) = &report.discovered_rig {
+        records.push((
+            "rig3r.discovered_rig".to_string(),
+            BTreeMap::from([
+                ("cameras".to_string(), to_json(&rig.cameras)),
+                ("units".to_string(), rig.units.clone()),
+                ("windows".to_string(), rig.windows.to_string()),
+                ("frames".to_string(), to_json(&rig.frames)),
+            ]),
+        ));
+    }
     writer.finish(&records)?;
     let write_finish = clock.elapsed().as_secs_f64();
     report.times.write_s += write_finish;
@@ -399,6 +458,7 @@ struct RunState {
     last_rig_timestep: Option<usize>,
     failures: usize,
     assumed_intrinsics: usize,
+    discovery: Option<RigDiscovery>,
 }
 
 impl RunState {
@@ -413,10 +473,12 @@ impl RunState {
         writer: &mut OutputWriter,
         times: &mut StageTimes,
         warnings: &mut Vec<String>,
+        sink: &mut dyn WindowSink,
     ) -> Result<(), PipelineError> {
         let clock = Instant::now();
         let predictions = predictor.predict(window)?;
-        times.model_s += clock.elapsed().as_secs_f64();
+        let model_s = clock.elapsed().as_secs_f64();
+        times.model_s += model_s;
 
         let clock = Instant::now();
         let cameras = decode_window(window, &predictions, rig)?;
@@ -460,7 +522,16 @@ impl RunState {
         let keep_from = window.first_timestep;
         let (placed, alignment) = self.stitcher.add(&poses, keep_from);
         self.calibration.add(&cameras);
+        let discovery = self.discovery.as_mut().map(|d| d.add(&cameras));
         times.stitch_s += clock.elapsed().as_secs_f64();
+        sink.window(&WindowOutput {
+            window,
+            cameras: &cameras,
+            placed: &placed,
+            world_from_first,
+            model_s,
+            discovery: discovery.as_ref(),
+        })?;
 
         let clock = Instant::now();
         let by_key: BTreeMap<(usize, usize), &DecodedFrame> = cameras

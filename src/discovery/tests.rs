@@ -1,0 +1,195 @@
+use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+
+use super::cluster::{cluster, weighted_median, DiscoveryConfig, RigObservation};
+use crate::eval::metrics::{cluster_assignment, rig_id_accuracy, rig_maa};
+use crate::geometry::testing::GaussianNoise;
+use crate::synth::RigPreset;
+
+/// Scene depth (m) the model normalizes by in these tests: observations are in model units.
+const DEPTH_M: f64 = 10.0;
+
+/// rig_from_cam (model units) and focal per width of every camera of a preset (camera 0 the
+/// reference).
+fn rig_of(preset: RigPreset) -> Vec<(Isometry3<f64>, f64)> {
+    let cameras = preset.cameras(1.0);
+    let base_from_ref = cameras[0].base_from_cam;
+    cameras
+        .iter()
+        .map(|c| {
+            let mut rig_from_cam = base_from_ref.inverse() * c.base_from_cam;
+            rig_from_cam.translation.vector /= DEPTH_M;
+            (rig_from_cam, c.intrinsics.fx / c.intrinsics.width as f64)
+        })
+        .collect()
+}
+
+/// `timesteps` noisy observations of every camera, shuffled; returns them and the true camera
+/// of each. Noise: `rotation_deg` about a random axis, `centre` (model units) per axis,
+/// 2% focal.
+fn observations(
+    rig: &[(Isometry3<f64>, f64)],
+    timesteps: usize,
+    rotation_deg: f64,
+    centre: f64,
+    seed: u64,
+) -> (Vec<RigObservation>, Vec<usize>) {
+    let mut noise = GaussianNoise::new(seed);
+    let mut items = Vec::new();
+    for _ in 0..timesteps {
+        for (camera, (rig_from_cam, focal)) in rig.iter().enumerate() {
+            let axis = noise.normal_vector();
+            let turn = UnitQuaternion::from_scaled_axis(
+                axis.normalize() * (rotation_deg * noise.normal()).to_radians(),
+            );
+            let shift = noise.normal_vector() * centre;
+            let noisy = Isometry3::from_parts(
+                Translation3::from(rig_from_cam.translation.vector + shift),
+                turn * rig_from_cam.rotation,
+            );
+            let focal = focal * (1.0 + 0.02 * noise.normal());
+            items.push((
+                noise.uniform(),
+                RigObservation::frame(noisy, Some(focal)),
+                camera,
+            ));
+        }
+    }
+    // Shuffle by a random key: the order must not matter.
+    items.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let truth = items.iter().map(|(_, _, c)| *c).collect();
+    (items.into_iter().map(|(_, o, _)| o).collect(), truth)
+}
+
+fn check_preset(preset: RigPreset, seed: u64) {
+    let rig = rig_of(preset);
+    let (observations, truth) = observations(&rig, 6, 1.5, 0.003, seed);
+    let clustering = cluster(&observations, &DiscoveryConfig::default());
+    assert_eq!(
+        clustering.cameras.len(),
+        rig.len(),
+        "{preset}: {} clusters for {} cameras",
+        clustering.cameras.len(),
+        rig.len()
+    );
+    let accuracy = rig_id_accuracy(&clustering.labels, &truth).unwrap();
+    assert_eq!(accuracy, 100.0, "{preset}");
+    // The discovered camera 0 is the reference, at the rig origin.
+    assert!(clustering.cameras[0].rig_from_cam.translation.vector.norm() < 0.01);
+    if rig.len() > 1 {
+        let matching = cluster_assignment(&clustering.labels, &truth).unwrap();
+        let predicted: Vec<Isometry3<f64>> = matching
+            .iter()
+            .map(|(p, _)| clustering.cameras[*p].rig_from_cam)
+            .collect();
+        let expected: Vec<Isometry3<f64>> = matching.iter().map(|(_, t)| rig[*t].0).collect();
+        let maa = rig_maa(&predicted, &expected).unwrap();
+        // Short baselines (0.3 m = 0.03 units against 0.003 noise) cost translation-direction
+        // accuracy at the tight thresholds, so mAA stays below 100 for the close-set rigs.
+        assert!(maa > 60.0, "{preset}: rig mAA {maa}");
+        for (p, t) in &matching {
+            let angle = clustering.cameras[*p]
+                .rig_from_cam
+                .rotation
+                .angle_to(&rig[*t].0.rotation)
+                .to_degrees();
+            assert!(angle < 2.0, "{preset}: camera {t} off by {angle} deg");
+        }
+    }
+}
+
+#[test]
+fn clusters_1_3_5_7_camera_rigs_with_noise() {
+    for (seed, preset) in [
+        RigPreset::Mono,
+        RigPreset::Front3,
+        RigPreset::Five,
+        RigPreset::Seven,
+        RigPreset::Stereo,
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        check_preset(preset, seed as u64);
+    }
+}
+
+#[test]
+fn mono_identity_rig_raymaps_give_one_cluster() {
+    // Exact identities and the model's small noise around them both stay one camera.
+    let exact: Vec<RigObservation> = (0..24)
+        .map(|_| RigObservation::frame(Isometry3::identity(), Some(0.8)))
+        .collect();
+    let clustering = cluster(&exact, &DiscoveryConfig::default());
+    assert_eq!(clustering.cameras.len(), 1);
+    assert!(clustering.labels.iter().all(|&l| l == 0));
+    let (noisy, _) = observations(&[(Isometry3::identity(), 0.8)], 24, 2.0, 0.003, 7);
+    assert_eq!(
+        cluster(&noisy, &DiscoveryConfig::default()).cameras.len(),
+        1
+    );
+}
+
+#[test]
+fn labels_and_cameras_do_not_depend_on_the_input_order() {
+    let rig = rig_of(RigPreset::Five);
+    let (observations, _) = observations(&rig, 4, 1.0, 0.003, 3);
+    let forward = cluster(&observations, &DiscoveryConfig::default());
+    let mut reversed_input = observations.clone();
+    reversed_input.reverse();
+    let reversed = cluster(&reversed_input, &DiscoveryConfig::default());
+    let mut labels = reversed.labels.clone();
+    labels.reverse();
+    // Canonical labels: the same label for the same frame, not just the same partition.
+    assert_eq!(forward.labels, labels);
+    for (a, b) in forward.cameras.iter().zip(&reversed.cameras) {
+        assert!(a.rig_from_cam.rotation.angle_to(&b.rig_from_cam.rotation) < 1e-9);
+        assert!(
+            (a.rig_from_cam.translation.vector - b.rig_from_cam.translation.vector).norm() < 1e-9
+        );
+    }
+    // Reference first, then left to right (the optical axis azimuth grows to the right).
+    let azimuths: Vec<f64> = forward
+        .cameras
+        .iter()
+        .skip(1)
+        .map(|c| {
+            let axis = c.rig_from_cam.rotation * Vector3::z();
+            axis.x.atan2(axis.z)
+        })
+        .collect();
+    assert!(azimuths.windows(2).all(|w| w[0] <= w[1]), "{azimuths:?}");
+}
+
+#[test]
+fn a_bad_frame_does_not_move_the_camera_estimate() {
+    // Median centres: one wild frame in a cluster of ten leaves the centre where it was.
+    let mut frames: Vec<RigObservation> = (0..10)
+        .map(|_| RigObservation::frame(Isometry3::translation(0.5, 0.0, 0.0), Some(0.8)))
+        .collect();
+    frames.push(RigObservation::frame(
+        Isometry3::translation(0.5, 0.0, 0.12),
+        Some(0.8),
+    ));
+    let summary = super::cluster::summarize(&frames.iter().collect::<Vec<_>>());
+    assert!((summary.rig_from_cam.translation.vector - Vector3::new(0.5, 0.0, 0.0)).norm() < 1e-12);
+    assert_eq!(
+        weighted_median(vec![(1.0, 1.0), (5.0, 1.0), (2.0, 3.0)]),
+        Some(2.0)
+    );
+    assert_eq!(weighted_median(vec![]), None);
+}
+
+#[test]
+fn empty_and_non_finite_input() {
+    let clustering = cluster(&[], &DiscoveryConfig::default());
+    assert!(clustering.labels.is_empty() && clustering.cameras.is_empty());
+    let mut bad = Isometry3::identity();
+    bad.translation.vector.x = f64::NAN;
+    let frames = vec![
+        RigObservation::frame(Isometry3::identity(), None),
+        RigObservation::frame(bad, None),
+    ];
+    // The broken frame is its own cluster and does not poison the good one.
+    let clustering = cluster(&frames, &DiscoveryConfig::default());
+    assert_eq!(clustering.cameras.len(), 2);
+}

@@ -1,0 +1,1098 @@
+//! `rig3r eval`: run the pipeline over held-out logs with ground truth and
+//! print the paper's tables (§4): pose RRA/RTA/mAA for Unstr (metadata none),
+//! Calib (all) and each metadata field alone (Tables 1 and 5), pointmap
+//! accuracy / completeness / Chamfer (Table 2), rig discovery on 1/3/5/7
+//! camera rigs (Fig. 5a), and the wall time per window.
+//!
+//! Protocol, per window of the pipeline (up to 24 frames, as the paper's
+//! samples):
+//! - pose: every frame pair of the window's decoded poses against the ground
+//!   truth `world_from_base(t) · base_from_cam` (ego trajectory ∘ extrinsics);
+//!   frames the pipeline could not decode count as wrong; metrics are averaged
+//!   over windows;
+//! - points: the window's predicted points (confidence above the threshold)
+//!   mapped to the world by the Sim(3) that aligns the predicted camera centres
+//!   to the ground-truth ones, against the lidar scans of the window's time
+//!   span in the world, kept where some camera of the window sees them;
+//! - rig discovery (metadata none): the window's frames clustered by their rig
+//!   raymaps, rig ID accuracy by Hungarian matching of clusters to cameras,
+//!   rig mAA over the matched cameras' rig poses.
+//!
+//! Two reference rows use no image, only the first rig pose of each window and
+//! the extrinsics: the rig standing still, and the rig driving straight ahead
+//! at [`REFERENCE_SPEED_MPS`].
+
+use std::collections::BTreeMap;
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+use super::metrics::{
+    cluster_assignment, point_metrics, pose_metrics, rig_id_accuracy, rig_maa, PointMetrics,
+    PoseMetrics,
+};
+use crate::camera::Intrinsics;
+use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
+use crate::log::{interpolate_pose, LogInfo, LogReader, TimedPose};
+use crate::model::{ModelConfig, Rig3r};
+use crate::pipeline::{
+    process_with_sink, GroundTruthPredictor, ModelPredictor, PipelineError, ProcessOptions,
+    WindowOutput, WindowPredictor, WindowSink,
+};
+use crate::rig::{reference_camera, MetadataSelection, WindowConfig};
+use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
+
+/// Speed (m/s) of the constant-velocity reference row: the mean speed of the
+/// training logs, i.e. the synth default cruise speed (`SynthConfig::default()`).
+pub const REFERENCE_SPEED_MPS: f64 = 10.0;
+
+/// Held-out logs use synth seeds below this; training must use seeds >= it.
+pub const TRAINING_MIN_SEED: u64 = 1000;
+
+/// Frame rate of the held-out logs: with 5 cameras a 24-frame window holds 4
+/// timesteps, which at 2 Hz span about 2 s of driving (the paper's samples).
+pub const HELD_OUT_FPS: f64 = 2.0;
+
+/// Seconds of driving per held-out log (small enough for CPU evaluation).
+pub const HELD_OUT_DURATION_S: f64 = 3.0;
+
+/// Most predicted / ground-truth points per window scored (a deterministic
+/// subsample: nearest-neighbour queries stay fast).
+const MAX_PREDICTED_POINTS: usize = 20_000;
+const MAX_GROUND_TRUTH_POINTS: usize = 50_000;
+
+/// Lidar scans up to this long before the window's first frame or after its
+/// last belong to the window (half a held-out frame period).
+const LIDAR_MARGIN_NS: u64 = 250_000_000;
+
+#[derive(Debug, thiserror::Error)]
+pub enum EvalError {
+    #[error("{0}")]
+    Pipeline(#[from] PipelineError),
+    #[error("{0}")]
+    Log(#[from] crate::log::LogError),
+    #[error("{0}")]
+    Input(String),
+    #[error("model: {0}")]
+    Model(String),
+    #[error("synthesizing {path}: {why}")]
+    Synth { path: PathBuf, why: String },
+}
+
+/// What stands in for the model.
+#[derive(Debug, Clone)]
+pub enum PredictorChoice {
+    /// The shipped model (`models/default`).
+    DefaultModel,
+    ModelDir(PathBuf),
+    /// A randomly initialized small model (plumbing only).
+    RandomWeights,
+    /// The ground-truth raymap test double.
+    GroundTruth,
+}
+
+/// What the held-out set and the evaluated logs are used for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct LogRole {
+    /// Pose, pointmap and ablation tables.
+    pub pose: bool,
+    /// Rig discovery (metadata none).
+    pub discovery: bool,
+}
+
+/// One held-out log: the synth configuration that makes it.
+#[derive(Debug, Clone)]
+pub struct HeldOutLog {
+    pub file_name: String,
+    pub config: SynthConfig,
+    pub role: LogRole,
+}
+
+/// The fixed held-out set, seeds 0..7: four 5-camera logs for the pose and
+/// pointmap tables (and discovery), and 1-, 3- and 7-camera logs for rig
+/// discovery, each [`HELD_OUT_DURATION_S`] at [`HELD_OUT_FPS`].
+pub fn held_out_set() -> Vec<HeldOutLog> {
+    let both = LogRole {
+        pose: true,
+        discovery: true,
+    };
+    let discovery = LogRole {
+        pose: false,
+        discovery: true,
+    };
+    let five = [
+        TrajectoryKind::Curve,
+        TrajectoryKind::LaneChange,
+        TrajectoryKind::Straight,
+        TrajectoryKind::StopAndGo,
+    ];
+    let mut logs: Vec<(RigPreset, TrajectoryKind, LogRole)> =
+        five.iter().map(|&t| (RigPreset::Five, t, both)).collect();
+    logs.push((RigPreset::Mono, TrajectoryKind::Curve, discovery));
+    logs.push((RigPreset::Front3, TrajectoryKind::LaneChange, discovery));
+    logs.push((RigPreset::Seven, TrajectoryKind::Curve, discovery));
+    logs.into_iter()
+        .enumerate()
+        .map(|(seed, (rig, trajectory, role))| HeldOutLog {
+            file_name: format!("heldout-{seed}-{rig}-{trajectory}.mcap"),
+            config: SynthConfig {
+                rig,
+                seed: seed as u64,
+                duration_s: HELD_OUT_DURATION_S,
+                fps: HELD_OUT_FPS,
+                trajectory,
+                // One lidar scan per timestep for the pointmap ground truth.
+                lidar_hz: HELD_OUT_FPS,
+                ..SynthConfig::default()
+            },
+            role,
+        })
+        .collect()
+}
+
+/// The held-out logs in `dir`, synthesizing the missing ones.
+pub fn ensure_held_out(
+    dir: &Path,
+    mut progress: impl FnMut(&str),
+) -> Result<Vec<(PathBuf, LogRole)>, EvalError> {
+    std::fs::create_dir_all(dir).map_err(|e| EvalError::Synth {
+        path: dir.into(),
+        why: e.to_string(),
+    })?;
+    let mut logs = Vec::new();
+    for log in held_out_set() {
+        debug_assert!(log.config.seed < TRAINING_MIN_SEED);
+        let path = dir.join(&log.file_name);
+        if !path.exists() {
+            progress(&format!("synthesizing held-out log {}", path.display()));
+            synthesize(&log.config, &path, |_, _| {}).map_err(|e| EvalError::Synth {
+                path: path.clone(),
+                why: e.to_string(),
+            })?;
+        }
+        logs.push((path, log.role));
+    }
+    Ok(logs)
+}
+
+/// Everything `evaluate` needs.
+#[derive(Debug, Clone)]
+pub struct EvalOptions {
+    /// Logs to score, each with its role.
+    pub logs: Vec<(PathBuf, LogRole)>,
+    pub predictor: PredictorChoice,
+    pub window: WindowConfig,
+    /// Points below this confidence are left out of the pointmap metrics.
+    pub confidence_threshold: f32,
+}
+
+impl EvalOptions {
+    pub fn new(logs: Vec<(PathBuf, LogRole)>, predictor: PredictorChoice) -> Self {
+        EvalOptions {
+            logs,
+            predictor,
+            window: WindowConfig::default(),
+            confidence_threshold: ProcessOptions::default().confidence_threshold,
+        }
+    }
+}
+
+/// A pose table row: metrics averaged over windows.
+#[derive(Debug, Clone, Serialize)]
+pub struct PoseRow {
+    pub method: String,
+    /// Metadata given to the model ("-" for the reference rows).
+    pub metadata: String,
+    pub metrics: Option<PoseMetrics>,
+    pub windows: usize,
+    pub logs: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PointRow {
+    pub method: String,
+    pub metadata: String,
+    /// Metres.
+    pub metrics: Option<PointMetrics>,
+    pub windows: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct DiscoveryRow {
+    pub cameras: usize,
+    pub logs: usize,
+    pub windows: usize,
+    /// Mean over windows, percent.
+    pub rig_id_accuracy: Option<f64>,
+    /// Mean over windows with two or more matched cameras; None for one camera.
+    pub rig_maa: Option<f64>,
+    pub mean_clusters: Option<f64>,
+    /// Agreement of the run-level discovered rig with the log's channels (percent).
+    pub run_agreement: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TimeRow {
+    pub metadata: String,
+    pub windows: usize,
+    /// Seconds of model (predictor) time per window.
+    pub model_s_per_window: f64,
+    /// Seconds of the whole pipeline per window (demux to output).
+    pub total_s_per_window: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub predictor: String,
+    pub logs: Vec<String>,
+    pub pose: Vec<PoseRow>,
+    pub points: Vec<PointRow>,
+    pub discovery: Vec<DiscoveryRow>,
+    pub time: Vec<TimeRow>,
+    pub notes: Vec<String>,
+    pub total_s: f64,
+}
+
+/// The metadata settings of the tables: label, method name, selection.
+fn settings() -> Vec<(&'static str, &'static str, MetadataSelection)> {
+    let only = |f: &str| {
+        f.parse::<MetadataSelection>()
+            .unwrap_or(MetadataSelection::NONE)
+    };
+    vec![
+        ("none", "Rig3R Unstr", MetadataSelection::NONE),
+        ("all", "Rig3R Calib", MetadataSelection::ALL),
+        ("cam", "  cam only", only("cam")),
+        ("time", "  time only", only("time")),
+        ("rig", "  rig only", only("rig")),
+    ]
+}
+
+const STATIC_REFERENCE: &str = "reference: rig at its first pose (no image)";
+const VELOCITY_REFERENCE: &str = "reference: straight ahead at 10 m/s (no image)";
+
+/// Ground truth of one log.
+struct Truth {
+    ego: Vec<TimedPose>,
+    base_from_cam: Vec<Isometry3<f64>>,
+    intrinsics: Vec<Option<Intrinsics>>,
+    /// Ground-truth rig_from_cam (rig = reference camera).
+    rig_from_cam: Vec<Isometry3<f64>>,
+    /// Lidar scans in the world: (stamp, points).
+    lidar_world: Vec<(u64, Vec<Point3<f64>>)>,
+}
+
+impl Truth {
+    fn load(path: &Path) -> Result<(Truth, LogInfo, Vec<String>), EvalError> {
+        let reader = LogReader::open(path)?;
+        let info = reader.info.clone();
+        let mut notes = Vec::new();
+        if info.ego_trajectory.is_empty() {
+            return Err(EvalError::Input(format!(
+                "{}: no ground-truth ego poses (a dynamic transform to the rig's base frame); eval needs ground truth",
+                path.display()
+            )));
+        }
+        let mut base_from_cam = Vec::new();
+        for camera in &info.cameras {
+            base_from_cam.push(camera.base_from_cam.ok_or_else(|| {
+                EvalError::Input(format!(
+                    "{}: camera {} has no extrinsics; eval needs ground-truth extrinsics",
+                    path.display(),
+                    camera.name
+                ))
+            })?);
+        }
+        let reference = reference_camera(&info.cameras);
+        let base_from_ref = base_from_cam[reference];
+        let rig_from_cam = base_from_cam
+            .iter()
+            .map(|b| base_from_ref.inverse() * b)
+            .collect();
+        let base_frame = info.cameras.iter().find_map(|c| c.base_frame.clone());
+        let mut lidar_world = Vec::new();
+        let clouds = reader.point_clouds()?;
+        let mut skipped = 0usize;
+        for cloud in clouds {
+            let world_from_sensor = match info.transforms.static_root_from(&cloud.frame_id) {
+                Some((root, base_from_sensor)) if Some(&root) == base_frame.as_ref() => {
+                    interpolate_pose(&info.ego_trajectory, cloud.stamp_ns)
+                        .map(|world_from_base| world_from_base * base_from_sensor)
+                }
+                _ if Some(&cloud.frame_id) == info.world_frame.as_ref() => {
+                    Some(Isometry3::identity())
+                }
+                _ if Some(&cloud.frame_id) == base_frame.as_ref() => {
+                    interpolate_pose(&info.ego_trajectory, cloud.stamp_ns)
+                }
+                _ => None,
+            };
+            let Some(world_from_sensor) = world_from_sensor else {
+                skipped += 1;
+                continue;
+            };
+            let points = cloud
+                .points
+                .iter()
+                .map(|p| world_from_sensor * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                .collect();
+            lidar_world.push((cloud.stamp_ns, points));
+        }
+        if skipped > 0 {
+            notes.push(format!(
+                "{}: {skipped} point clouds could not be placed in the world (frame not linked to the ego pose)",
+                path.display()
+            ));
+        }
+        Ok((
+            Truth {
+                ego: info.ego_trajectory.clone(),
+                base_from_cam,
+                intrinsics: info.cameras.iter().map(|c| c.intrinsics.clone()).collect(),
+                rig_from_cam,
+                lidar_world,
+            },
+            info,
+            notes,
+        ))
+    }
+
+    fn world_from_base(&self, t_ns: u64) -> Option<Isometry3<f64>> {
+        interpolate_pose(&self.ego, t_ns)
+    }
+
+    fn world_from_cam(&self, camera: usize, t_ns: u64) -> Option<Isometry3<f64>> {
+        Some(self.world_from_base(t_ns)? * self.base_from_cam.get(camera)?)
+    }
+}
+
+/// A pose that fails every threshold (for frames the pipeline did not pose).
+fn missing_pose() -> Isometry3<f64> {
+    Isometry3::from_parts(
+        Translation3::new(f64::NAN, f64::NAN, f64::NAN),
+        UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(f64::NAN, 0.0, 0.0, 0.0)),
+    )
+}
+
+/// Per-window results of one run.
+#[derive(Default)]
+struct RunScores {
+    pose: Vec<PoseMetrics>,
+    static_reference: Vec<PoseMetrics>,
+    velocity_reference: Vec<PoseMetrics>,
+    points: Vec<PointMetrics>,
+    rig_id: Vec<f64>,
+    rig_maa: Vec<f64>,
+    clusters: Vec<usize>,
+    model_s: Vec<f64>,
+    notes: Vec<String>,
+}
+
+struct EvalSink<'a> {
+    truth: &'a Truth,
+    scores: RunScores,
+    references: bool,
+    points: bool,
+    confidence_threshold: f32,
+}
+
+impl EvalSink<'_> {
+    fn score_window(&mut self, output: &WindowOutput<'_>) {
+        let truth = self.truth;
+        let window = output.window;
+        let decoded: BTreeMap<(usize, usize), &crate::pipeline::DecodedFrame> = output
+            .cameras
+            .frames
+            .iter()
+            .map(|f| ((f.timestep, f.camera), f))
+            .collect();
+        let mut predicted = Vec::new();
+        let mut expected = Vec::new();
+        for frame in &window.frames {
+            let Some(gt) = truth.world_from_cam(frame.camera, frame.timestamp_ns) else {
+                continue;
+            };
+            expected.push(gt);
+            predicted.push(
+                decoded
+                    .get(&(frame.timestep, frame.camera))
+                    .map_or_else(missing_pose, |d| d.ref_from_cam),
+            );
+        }
+        match pose_metrics(&predicted, &expected) {
+            Ok(m) => self.scores.pose.push(m),
+            Err(e) => self
+                .scores
+                .notes
+                .push(format!("window {}: pose metrics: {e}", window.index)),
+        }
+        if self.references {
+            self.score_references(output);
+        }
+        if self.points {
+            self.score_points(output);
+        }
+        if let Some(discovery) = output.discovery {
+            let frames = &output.cameras.frames;
+            let labels = &discovery.clustering.labels;
+            let truth_labels: Vec<usize> =
+                discovery.frames.iter().map(|&f| frames[f].camera).collect();
+            if let Ok(accuracy) = rig_id_accuracy(labels, &truth_labels) {
+                // Frames without a rig raymap (or not decoded at all) count as wrong.
+                let scored = labels.len() as f64 / window.frames.len().max(1) as f64;
+                self.scores.rig_id.push(accuracy * scored);
+            }
+            self.scores
+                .clusters
+                .push(discovery.clustering.cameras.len());
+            if let Ok(matching) = cluster_assignment(labels, &truth_labels) {
+                let pred: Vec<Isometry3<f64>> = matching
+                    .iter()
+                    .filter_map(|(p, _)| discovery.clustering.cameras.get(*p))
+                    .map(|c| c.rig_from_cam)
+                    .collect();
+                let gt: Vec<Isometry3<f64>> = matching
+                    .iter()
+                    .filter_map(|(_, t)| truth.rig_from_cam.get(*t).copied())
+                    .collect();
+                if pred.len() >= 2 && pred.len() == gt.len() {
+                    if let Ok(maa) = rig_maa(&pred, &gt) {
+                        self.scores.rig_maa.push(maa);
+                    }
+                }
+            }
+        }
+        self.scores.model_s.push(output.model_s);
+    }
+
+    /// The two no-image rows: the rig at the window's first pose, and the rig
+    /// moving straight ahead (base +x, REP 103) at the reference speed.
+    fn score_references(&mut self, output: &WindowOutput<'_>) {
+        let truth = self.truth;
+        let Some(first) = output.window.frames.first() else {
+            return;
+        };
+        let t0 = first.timestamp_ns;
+        let Some(world_from_base0) = truth.world_from_base(t0) else {
+            return;
+        };
+        let mut expected = Vec::new();
+        let mut still = Vec::new();
+        let mut moving = Vec::new();
+        for frame in &output.window.frames {
+            let (Some(gt), Some(base_from_cam)) = (
+                truth.world_from_cam(frame.camera, frame.timestamp_ns),
+                truth.base_from_cam.get(frame.camera),
+            ) else {
+                continue;
+            };
+            expected.push(gt);
+            still.push(world_from_base0 * base_from_cam);
+            let dt = (frame.timestamp_ns as f64 - t0 as f64) * 1e-9;
+            moving.push(
+                world_from_base0
+                    * Isometry3::translation(REFERENCE_SPEED_MPS * dt, 0.0, 0.0)
+                    * base_from_cam,
+            );
+        }
+        if let Ok(m) = pose_metrics(&still, &expected) {
+            self.scores.static_reference.push(m);
+        }
+        if let Ok(m) = pose_metrics(&moving, &expected) {
+            self.scores.velocity_reference.push(m);
+        }
+    }
+
+    fn score_points(&mut self, output: &WindowOutput<'_>) {
+        let truth = self.truth;
+        let index = output.window.index;
+        let frames = &output.cameras.frames;
+        let mut pred_centres = Vec::new();
+        let mut gt_centres = Vec::new();
+        let mut gt_poses = Vec::new();
+        for frame in frames {
+            if let Some(gt) = truth.world_from_cam(frame.camera, frame.timestamp_ns) {
+                pred_centres.push(Point3::from(frame.ref_from_cam.translation.vector));
+                gt_centres.push(Point3::from(gt.translation.vector));
+                gt_poses.push((frame.camera, gt, frame.ref_from_cam));
+            }
+        }
+        let Some(world_from_ref) = align_centres(&gt_poses, &pred_centres, &gt_centres) else {
+            self.scores.notes.push(format!(
+                "window {index}: no Sim(3) from predicted to ground-truth camera centres; points not scored"
+            ));
+            return;
+        };
+        let total: usize = frames
+            .iter()
+            .map(|f| {
+                f.confidence
+                    .iter()
+                    .filter(|c| **c >= self.confidence_threshold)
+                    .count()
+            })
+            .sum();
+        let step = total.div_ceil(MAX_PREDICTED_POINTS).max(1);
+        let mut predicted = Vec::with_capacity(total / step + 1);
+        let mut counter = 0usize;
+        for frame in frames {
+            for (p, c) in frame.points_cam.iter().zip(&frame.confidence) {
+                if *c < self.confidence_threshold {
+                    continue;
+                }
+                counter += 1;
+                if !counter.is_multiple_of(step) {
+                    continue;
+                }
+                let in_ref =
+                    frame.ref_from_cam * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                predicted.push(world_from_ref.apply(&in_ref));
+            }
+        }
+        // Lidar scans of the window's time span, kept where a window camera sees them.
+        let (Some(start), Some(end)) = (
+            frames.iter().map(|f| f.timestamp_ns).min(),
+            frames.iter().map(|f| f.timestamp_ns).max(),
+        ) else {
+            return;
+        };
+        let margin = LIDAR_MARGIN_NS;
+        let mut ground_truth = Vec::new();
+        for (stamp, points) in &truth.lidar_world {
+            if *stamp + margin < start || *stamp > end + margin {
+                continue;
+            }
+            for p in points {
+                let seen = gt_poses.iter().any(|(camera, world_from_cam, _)| {
+                    let Some(Some(k)) = truth.intrinsics.get(*camera) else {
+                        return false;
+                    };
+                    let in_cam = world_from_cam.inverse() * p;
+                    k.project(&in_cam.coords).is_some_and(|(u, v)| {
+                        u >= 0.0 && v >= 0.0 && u < k.width as f64 && v < k.height as f64
+                    })
+                });
+                if seen {
+                    ground_truth.push(*p);
+                }
+            }
+        }
+        if ground_truth.len() > MAX_GROUND_TRUTH_POINTS {
+            let step = ground_truth.len().div_ceil(MAX_GROUND_TRUTH_POINTS);
+            ground_truth = ground_truth.into_iter().step_by(step).collect();
+        }
+        match point_metrics(&predicted, &ground_truth) {
+            Ok(m) => self.scores.points.push(m),
+            Err(e) => self
+                .scores
+                .notes
+                .push(format!("window {index}: point metrics: {e}")),
+        }
+    }
+}
+
+impl WindowSink for EvalSink<'_> {
+    fn window(&mut self, output: &WindowOutput<'_>) -> Result<(), PipelineError> {
+        self.score_window(output);
+        Ok(())
+    }
+}
+
+/// world_from_ref: Umeyama Sim(3) of the predicted to the ground-truth camera
+/// centres; when the centres are degenerate (collinear: one camera driving
+/// straight), the rotation from the chordal mean of the per-frame rotation
+/// offsets and the scale and translation from the centres.
+fn align_centres(
+    poses: &[(usize, Isometry3<f64>, Isometry3<f64>)],
+    pred: &[Point3<f64>],
+    gt: &[Point3<f64>],
+) -> Option<Sim3> {
+    if let Ok(sim) = umeyama_sim3(pred, gt, None) {
+        if sim.scale.is_finite() && sim.scale > 0.0 {
+            return Some(sim);
+        }
+    }
+    let offsets: Vec<UnitQuaternion<f64>> = poses
+        .iter()
+        .map(|(_, world_from_cam, ref_from_cam)| {
+            world_from_cam.rotation * ref_from_cam.rotation.inverse()
+        })
+        .collect();
+    let rotation = chordal_mean(&offsets, None).ok()?;
+    let n = pred.len().max(1) as f64;
+    let pred_mean = pred.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let gt_mean = gt.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / n;
+    let (mut num, mut den) = (0.0, 0.0);
+    for (p, g) in pred.iter().zip(gt) {
+        let rp = rotation * (p.coords - pred_mean);
+        num += rp.dot(&(g.coords - gt_mean));
+        den += rp.norm_squared();
+    }
+    let scale = if den > 1e-18 && num > 0.0 {
+        num / den
+    } else {
+        1.0
+    };
+    Some(Sim3 {
+        scale,
+        rotation,
+        translation: gt_mean - scale * (rotation * pred_mean),
+    })
+}
+
+fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
+    if rows.is_empty() {
+        return None;
+    }
+    let n = rows.len() as f64;
+    let mean = |f: fn(&PoseMetrics) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    Some(PoseMetrics {
+        rra15: mean(|m| m.rra15),
+        rta15: mean(|m| m.rta15),
+        rra5: mean(|m| m.rra5),
+        rta5: mean(|m| m.rta5),
+        maa30: mean(|m| m.maa30),
+        pairs: rows.iter().map(|m| m.pairs).sum(),
+    })
+}
+
+fn mean_points(rows: &[PointMetrics]) -> Option<PointMetrics> {
+    if rows.is_empty() {
+        return None;
+    }
+    let n = rows.len() as f64;
+    let mean = |f: fn(&PointMetrics) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    Some(PointMetrics {
+        accuracy: mean(|m| m.accuracy),
+        completeness: mean(|m| m.completeness),
+        chamfer: mean(|m| m.chamfer),
+    })
+}
+
+fn mean(values: &[f64]) -> Option<f64> {
+    (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
+}
+
+/// The model, loaded once for all logs; the ground-truth double per log.
+enum Predictors {
+    Model(Box<ModelPredictor>),
+    GroundTruth,
+}
+
+impl Predictors {
+    fn load(choice: &PredictorChoice) -> Result<Predictors, EvalError> {
+        let device = candle_core::Device::Cpu;
+        Ok(match choice {
+            PredictorChoice::GroundTruth => Predictors::GroundTruth,
+            PredictorChoice::RandomWeights => {
+                let model = Rig3r::new_random(&ModelConfig::small(), 0, &device)
+                    .map_err(|e| EvalError::Model(e.to_string()))?;
+                Predictors::Model(Box::new(ModelPredictor {
+                    model,
+                    name: "small preset, random weights (seed 0)".into(),
+                }))
+            }
+            PredictorChoice::DefaultModel | PredictorChoice::ModelDir(_) => {
+                let dir = match choice {
+                    PredictorChoice::ModelDir(dir) => dir.clone(),
+                    _ => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default"),
+                };
+                if !dir.join(crate::model::CONFIG_FILE).exists() {
+                    return Err(EvalError::Model(format!(
+                        "no model at {}: pass --model DIR, --random-weights or --ground-truth-raymaps",
+                        dir.display()
+                    )));
+                }
+                let model = Rig3r::load_dir(&dir, &device)
+                    .map_err(|e| EvalError::Model(format!("loading {}: {e}", dir.display())))?;
+                Predictors::Model(Box::new(ModelPredictor {
+                    model,
+                    name: dir.display().to_string(),
+                }))
+            }
+        })
+    }
+
+    fn name(&self) -> String {
+        match self {
+            Predictors::Model(m) => m.name(),
+            Predictors::GroundTruth => "ground-truth raymaps (test double)".into(),
+        }
+    }
+}
+
+/// Scratch output path for one pipeline run (removed afterwards): unique per
+/// process, run and start time, so concurrent evals do not collide.
+fn scratch_output(run: usize) -> PathBuf {
+    let now = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    std::env::temp_dir().join(format!(
+        "rig3r-eval-{}-{run}-{now}.mcap",
+        std::process::id()
+    ))
+}
+
+/// Run every setting on every log and build the tables. `progress` gets a line
+/// per pipeline run.
+pub fn evaluate(
+    options: &EvalOptions,
+    mut progress: impl FnMut(&str),
+) -> Result<EvalReport, EvalError> {
+    let started = Instant::now();
+    let mut predictors = Predictors::load(&options.predictor)?;
+    let mut notes = Vec::new();
+    // Per setting label: (scores of all runs, logs, total seconds).
+    let mut by_setting: BTreeMap<&str, (RunScores, usize, f64, usize)> = BTreeMap::new();
+    let mut references = RunScores::default();
+    let mut reference_logs = 0usize;
+    // Per camera count: scores, logs, run-level agreement.
+    let mut by_rig: BTreeMap<usize, (RunScores, usize, Vec<f64>)> = BTreeMap::new();
+    let mut run_index = 0usize;
+    for (path, role) in &options.logs {
+        let (truth, info, log_notes) = Truth::load(path)?;
+        notes.extend(log_notes);
+        let cameras = info.cameras.len();
+        for (label, method, selection) in settings() {
+            let discovery_run = selection == MetadataSelection::NONE && role.discovery;
+            if !role.pose && !discovery_run {
+                continue;
+            }
+            let first_pose_run = role.pose && label == "none";
+            let mut gt_predictor;
+            let predictor: &mut dyn WindowPredictor = match &mut predictors {
+                Predictors::Model(model) => model.as_mut(),
+                Predictors::GroundTruth => {
+                    gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
+                    &mut gt_predictor
+                }
+            };
+            let mut sink = EvalSink {
+                truth: &truth,
+                scores: RunScores::default(),
+                references: first_pose_run,
+                points: role.pose && (label == "none" || label == "all"),
+                confidence_threshold: options.confidence_threshold,
+            };
+            let process_options = ProcessOptions {
+                metadata: Some(selection),
+                window: options.window.clone(),
+                confidence_threshold: options.confidence_threshold,
+                ..Default::default()
+            };
+            let output = scratch_output(run_index);
+            run_index += 1;
+            let result = process_with_sink(
+                path,
+                &output,
+                predictor,
+                &process_options,
+                |_, _| {},
+                &mut sink,
+            );
+            let _ = std::fs::remove_file(&output);
+            let report = match result {
+                Ok(report) => report,
+                Err(PipelineError::Rig(e)) => {
+                    // A setting the log cannot give (e.g. rig metadata without extrinsics).
+                    notes.push(format!("{} metadata {label}: skipped: {e}", path.display()));
+                    continue;
+                }
+                Err(e) => return Err(e.into()),
+            };
+            progress(&format!(
+                "{} metadata {label} ({method}): {} windows in {:.1} s",
+                path.display(),
+                report.windows,
+                report.times.total_s
+            ));
+            let mut scores = sink.scores;
+            for note in scores.notes.drain(..) {
+                notes.push(format!("{} metadata {label}: {note}", path.display()));
+            }
+            if first_pose_run {
+                references
+                    .static_reference
+                    .append(&mut scores.static_reference);
+                references
+                    .velocity_reference
+                    .append(&mut scores.velocity_reference);
+                reference_logs += 1;
+            }
+            if discovery_run {
+                let entry = by_rig.entry(cameras).or_default();
+                entry.0.rig_id.extend(scores.rig_id.iter().copied());
+                entry.0.rig_maa.extend(scores.rig_maa.iter().copied());
+                entry.0.clusters.extend(scores.clusters.iter().copied());
+                entry.0.model_s.extend(scores.model_s.iter().copied());
+                entry.1 += 1;
+                if let Some(agreement) = report
+                    .discovered_rig
+                    .as_ref()
+                    .and_then(|r| r.channel_agreement_percent)
+                {
+                    entry.2.push(agreement);
+                }
+            }
+            if role.pose {
+                let entry = by_setting.entry(label).or_default();
+                entry.0.pose.append(&mut scores.pose);
+                entry.0.points.append(&mut scores.points);
+                entry.0.model_s.append(&mut scores.model_s);
+                entry.1 += 1;
+                entry.2 += report.times.total_s;
+                entry.3 += report.windows;
+            }
+        }
+    }
+    let mut pose = Vec::new();
+    let mut points = Vec::new();
+    let mut time = Vec::new();
+    for (label, method, _) in settings() {
+        let Some((scores, logs, total_s, windows)) = by_setting.get(label) else {
+            continue;
+        };
+        pose.push(PoseRow {
+            method: method.trim().to_string(),
+            metadata: label.to_string(),
+            metrics: mean_pose(&scores.pose),
+            windows: scores.pose.len(),
+            logs: *logs,
+        });
+        if label == "none" || label == "all" {
+            points.push(PointRow {
+                method: method.to_string(),
+                metadata: label.to_string(),
+                metrics: mean_points(&scores.points),
+                windows: scores.points.len(),
+            });
+        }
+        time.push(TimeRow {
+            metadata: label.to_string(),
+            windows: *windows,
+            model_s_per_window: mean(&scores.model_s).unwrap_or(0.0),
+            total_s_per_window: total_s / (*windows).max(1) as f64,
+        });
+    }
+    if reference_logs > 0 {
+        for (method, rows) in [
+            (STATIC_REFERENCE, &references.static_reference),
+            (VELOCITY_REFERENCE, &references.velocity_reference),
+        ] {
+            pose.push(PoseRow {
+                method: method.to_string(),
+                metadata: "-".into(),
+                metrics: mean_pose(rows),
+                windows: rows.len(),
+                logs: reference_logs,
+            });
+        }
+    }
+    let discovery = by_rig
+        .iter()
+        .map(|(&cameras, (scores, logs, agreement))| DiscoveryRow {
+            cameras,
+            logs: *logs,
+            windows: scores.clusters.len(),
+            rig_id_accuracy: mean(&scores.rig_id),
+            rig_maa: mean(&scores.rig_maa),
+            mean_clusters: mean(
+                &scores
+                    .clusters
+                    .iter()
+                    .map(|&c| c as f64)
+                    .collect::<Vec<_>>(),
+            ),
+            run_agreement: mean(agreement),
+        })
+        .collect();
+    Ok(EvalReport {
+        predictor: predictors.name(),
+        logs: options
+            .logs
+            .iter()
+            .map(|(p, _)| p.display().to_string())
+            .collect(),
+        pose,
+        points,
+        discovery,
+        time,
+        notes,
+        total_s: started.elapsed().as_secs_f64(),
+    })
+}
+
+impl EvalReport {
+    /// The row of a pose table by its metadata label ("none", "all", ...) or reference name.
+    pub fn pose_row(&self, key: &str) -> Option<&PoseRow> {
+        self.pose
+            .iter()
+            .find(|r| r.metadata == key || r.method == key)
+    }
+
+    pub fn static_reference(&self) -> Option<&PoseRow> {
+        self.pose_row(STATIC_REFERENCE)
+    }
+
+    pub fn velocity_reference(&self) -> Option<&PoseRow> {
+        self.pose_row(VELOCITY_REFERENCE)
+    }
+}
+
+fn cell(value: Option<f64>, width: usize, decimals: usize) -> String {
+    match value {
+        Some(v) => format!("{v:>width$.decimals$}"),
+        None => format!("{:>width$}", "-"),
+    }
+}
+
+impl fmt::Display for EvalReport {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        writeln!(f, "predictor: {}", self.predictor)?;
+        writeln!(f, "logs: {}", self.logs.len())?;
+        writeln!(f)?;
+        writeln!(
+            f,
+            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows"
+        )?;
+        writeln!(
+            f,
+            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>6}",
+            "method (metadata)", "RRA@15", "RTA@15", "RRA@5", "RTA@5", "mAA@30", "windows", "pairs"
+        )?;
+        for row in &self.pose {
+            let m = row.metrics.as_ref();
+            let name = if row.metadata == "-" {
+                row.method.clone()
+            } else {
+                let indent = if matches!(row.metadata.as_str(), "cam" | "time" | "rig") {
+                    "  "
+                } else {
+                    ""
+                };
+                format!("{indent}{} ({})", row.method, row.metadata)
+            };
+            writeln!(
+                f,
+                "{:<48} {} {} {} {} {} {:>7} {:>6}",
+                name,
+                cell(m.map(|m| m.rra15), 6, 1),
+                cell(m.map(|m| m.rta15), 6, 1),
+                cell(m.map(|m| m.rra5), 6, 1),
+                cell(m.map(|m| m.rta5), 6, 1),
+                cell(m.map(|m| m.maa30), 6, 1),
+                row.windows,
+                m.map_or(0, |m| m.pairs)
+            )?;
+        }
+        writeln!(f)?;
+        writeln!(
+            f,
+            "Pointmap (Table 2): metres, predicted points Sim(3)-aligned by camera centres, against lidar"
+        )?;
+        writeln!(
+            f,
+            "{:<48} {:>8} {:>8} {:>8} {:>7}",
+            "method (metadata)", "Acc.", "Comp.", "Chamfer", "windows"
+        )?;
+        for row in &self.points {
+            let m = row.metrics.as_ref();
+            writeln!(
+                f,
+                "{:<48} {} {} {} {:>7}",
+                format!("{} ({})", row.method.trim(), row.metadata),
+                cell(m.map(|m| m.accuracy), 8, 3),
+                cell(m.map(|m| m.completeness), 8, 3),
+                cell(m.map(|m| m.chamfer), 8, 3),
+                row.windows
+            )?;
+        }
+        writeln!(f)?;
+        writeln!(
+            f,
+            "Rig discovery (Fig. 5a): metadata none, per window; run: the whole log's discovered rig"
+        )?;
+        writeln!(
+            f,
+            "{:>7} {:>5} {:>7} {:>10} {:>8} {:>9} {:>10}",
+            "cameras", "logs", "windows", "rig ID %", "rig mAA", "clusters", "run rig ID"
+        )?;
+        for row in &self.discovery {
+            writeln!(
+                f,
+                "{:>7} {:>5} {:>7} {} {} {} {}",
+                row.cameras,
+                row.logs,
+                row.windows,
+                cell(row.rig_id_accuracy, 10, 1),
+                cell(row.rig_maa, 8, 1),
+                cell(row.mean_clusters, 9, 2),
+                cell(row.run_agreement, 10, 1)
+            )?;
+        }
+        writeln!(f)?;
+        writeln!(f, "Wall time per window (s)")?;
+        writeln!(
+            f,
+            "{:<9} {:>7} {:>9} {:>9}",
+            "metadata", "windows", "model", "pipeline"
+        )?;
+        for row in &self.time {
+            writeln!(
+                f,
+                "{:<9} {:>7} {:>9.3} {:>9.3}",
+                row.metadata, row.windows, row.model_s_per_window, row.total_s_per_window
+            )?;
+        }
+        for note in &self.notes {
+            writeln!(f, "note: {note}")?;
+        }
+        writeln!(f, "evaluated in {:.1} s", self.total_s)
+    }
+}
+
+/// The `rig3r eval` command: the logs given (each used for every table) plus the
+/// held-out set in `held_out` (synthesized when missing); prints the tables or JSON.
+pub fn run_cli(
+    logs: &[PathBuf],
+    held_out: Option<&Path>,
+    predictor: PredictorChoice,
+    json: bool,
+) -> Result<(), EvalError> {
+    crate::model::tune_allocator();
+    let every = LogRole {
+        pose: true,
+        discovery: true,
+    };
+    let mut all: Vec<(PathBuf, LogRole)> = logs.iter().map(|p| (p.clone(), every)).collect();
+    if let Some(dir) = held_out {
+        all.extend(ensure_held_out(dir, |line| tracing::info!("{line}"))?);
+    }
+    if all.is_empty() {
+        return Err(EvalError::Input(
+            "no logs to evaluate: give LOG files or --held-out DIR".into(),
+        ));
+    }
+    for (path, _) in &all {
+        if !path.exists() {
+            return Err(EvalError::Input(format!(
+                "{}: no such file",
+                path.display()
+            )));
+        }
+    }
+    let report = evaluate(&EvalOptions::new(all, predictor), |line| {
+        tracing::info!("{line}")
+    })?;
+    if json {
+        let text = serde_json::to_string_pretty(&report)
+            .map_err(|e| EvalError::Input(format!("writing JSON: {e}")))?;
+        println!("{text}");
+    } else {
+        print!("{report}");
+    }
+    Ok(())
+}

@@ -1,0 +1,189 @@
+//! `eval` end to end on small synthetic logs: the ground-truth raymap double
+//! scores 100 mAA and 100% rig ID accuracy (one cluster on a mono log), the
+//! two no-image reference rows score clearly lower on a lane-change log, and
+//! `process --metadata none` writes the discovered rig and each frame's
+//! camera to the report and the output MCAP.
+
+use std::path::{Path, PathBuf};
+
+use rig3r::eval::run::{evaluate, held_out_set, EvalOptions, LogRole, PredictorChoice};
+use rig3r::log::LogReader;
+use rig3r::model::ModelConfig;
+use rig3r::pipeline::{process, GroundTruthPredictor, ProcessOptions};
+use rig3r::rig::{reference_camera, MetadataSelection};
+use rig3r::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
+
+/// The held-out log of this rig and trajectory, written into `dir`.
+fn held_out(dir: &Path, rig: RigPreset, trajectory: TrajectoryKind) -> (PathBuf, LogRole) {
+    let log = held_out_set()
+        .into_iter()
+        .find(|l| l.config.rig == rig && l.config.trajectory == trajectory)
+        .expect("in the held-out set");
+    assert!(log.config.seed < rig3r::eval::run::TRAINING_MIN_SEED);
+    let path = dir.join(&log.file_name);
+    synthesize(&log.config, &path, |_, _| {}).unwrap();
+    (path, log.role)
+}
+
+#[test]
+fn ground_truth_double_scores_100_and_references_score_lower() {
+    let dir = tempfile::tempdir().unwrap();
+    let lane_change = held_out(dir.path(), RigPreset::Five, TrajectoryKind::LaneChange);
+    let mono = held_out(dir.path(), RigPreset::Mono, TrajectoryKind::Curve);
+    let options = EvalOptions::new(vec![lane_change, mono], PredictorChoice::GroundTruth);
+    let report = evaluate(&options, |_| {}).unwrap();
+    println!("{report}");
+
+    for metadata in ["none", "all", "cam", "time", "rig"] {
+        let row = report.pose_row(metadata).unwrap();
+        let m = row.metrics.unwrap();
+        assert!(row.windows >= 2, "{metadata}: {} windows", row.windows);
+        for (name, value) in [
+            ("RRA@15", m.rra15),
+            ("RTA@15", m.rta15),
+            ("RRA@5", m.rra5),
+            ("RTA@5", m.rta5),
+            ("mAA@30", m.maa30),
+        ] {
+            assert!(value > 99.99, "metadata {metadata}: {name} {value}");
+        }
+    }
+    // Without images the rig's motion is unknown: standing still fails every cross-time
+    // translation, driving straight misses the lane change.
+    let double = report.pose_row("none").unwrap().metrics.unwrap().maa30;
+    let still = report.static_reference().unwrap().metrics.unwrap().maa30;
+    let straight = report.velocity_reference().unwrap().metrics.unwrap().maa30;
+    assert!(still < double - 50.0, "static reference mAA {still}");
+    assert!(
+        straight < double - 5.0,
+        "constant-velocity reference mAA {straight}"
+    );
+
+    // Points: scored, finite (the double's pointmap is not the scene, so no bound on the value).
+    for row in &report.points {
+        let m = row.metrics.unwrap();
+        assert!(row.windows >= 2 && m.chamfer.is_finite(), "{row:?}");
+    }
+
+    // Rig discovery: every frame in its camera's cluster; the mono log is one cluster.
+    let five = report.discovery.iter().find(|r| r.cameras == 5).unwrap();
+    assert_eq!(five.rig_id_accuracy, Some(100.0));
+    assert_eq!(five.mean_clusters, Some(5.0));
+    assert!(five.rig_maa.unwrap() > 99.99, "{five:?}");
+    assert_eq!(five.run_agreement, Some(100.0));
+    let one = report.discovery.iter().find(|r| r.cameras == 1).unwrap();
+    assert_eq!(one.rig_id_accuracy, Some(100.0));
+    assert_eq!(one.mean_clusters, Some(1.0));
+    assert_eq!(one.rig_maa, None, "no rig pose to score with one camera");
+
+    // Machines get the same numbers.
+    let json = serde_json::to_value(&report).unwrap();
+    assert!(json["pose"].as_array().unwrap().len() >= 7);
+    assert!(report.time.iter().all(|t| t.total_s_per_window > 0.0));
+}
+
+#[test]
+fn process_without_metadata_writes_the_discovered_rig() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("3cam.mcap");
+    let output = dir.path().join("out.mcap");
+    let config = SynthConfig {
+        rig: RigPreset::Front3,
+        seed: 11,
+        duration_s: 2.0,
+        trajectory: TrajectoryKind::Curve,
+        lidar_hz: 0.0,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let info = LogReader::open(&input).unwrap().info;
+    let mut predictor = GroundTruthPredictor::new(&info, ModelConfig::small()).unwrap();
+    let options = ProcessOptions {
+        metadata: Some(MetadataSelection::NONE),
+        ..Default::default()
+    };
+    let report = process(&input, &output, &mut predictor, &options, |_, _| {}).unwrap();
+    let rig = report.discovered_rig.as_ref().expect("a discovered rig");
+    assert_eq!(rig.cameras.len(), 3, "{:?}", rig.cameras);
+    assert_eq!(rig.channel_agreement_percent, Some(100.0));
+    let frames: u64 = info.cameras.iter().map(|c| c.frame_count).sum();
+    assert_eq!(rig.frames.len() as u64, frames, "every frame gets a camera");
+    assert!(rig.frames.iter().all(|f| f.camera.is_some()));
+    // Each channel maps to one discovered camera, and the poses are the nominal mounting.
+    let reference = reference_camera(&info.cameras);
+    let base_from_ref = info.cameras[reference].base_from_cam.unwrap();
+    assert!(rig.metric, "the log's rig calibration gives metres");
+    for camera in &rig.cameras {
+        let name = camera.log_camera.as_ref().unwrap();
+        assert_eq!(camera.log_camera_share_percent, Some(100.0));
+        let stream = info.cameras.iter().find(|c| &c.name == name).unwrap();
+        let expected = base_from_ref.inverse() * stream.base_from_cam.unwrap();
+        let estimate = camera.rig_from_cam();
+        let angle = estimate.rotation.angle_to(&expected.rotation).to_degrees();
+        let offset = (estimate.translation.vector - expected.translation.vector).norm();
+        assert!(
+            angle < 0.05 && offset < 1e-3,
+            "{name}: {angle} deg, {offset} m"
+        );
+        assert!(rig
+            .frames
+            .iter()
+            .filter(|f| &f.log_camera == name)
+            .all(|f| f.camera == Some(camera.id)));
+    }
+    assert_eq!(rig.cameras[0].log_camera.as_deref(), Some("front"));
+
+    // The output carries it as MCAP metadata.
+    let bytes = std::fs::read(&output).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let record = summary
+        .metadata_indexes
+        .iter()
+        .map(|index| mcap::read::metadata(&bytes, index).unwrap())
+        .find(|m| m.name == "rig3r.discovered_rig")
+        .expect("rig3r.discovered_rig metadata");
+    let cameras: serde_json::Value = serde_json::from_str(&record.metadata["cameras"]).unwrap();
+    assert_eq!(cameras.as_array().unwrap().len(), 3);
+    let assigned: serde_json::Value = serde_json::from_str(&record.metadata["frames"]).unwrap();
+    assert_eq!(assigned.as_array().unwrap().len() as u64, frames);
+
+    // With the rig given to the model there is nothing to discover.
+    let with_rig = process(
+        &input,
+        &dir.path().join("out2.mcap"),
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert!(with_rig.discovered_rig.is_none());
+}
+
+#[test]
+fn eval_without_ground_truth_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("no-extrinsics.mcap");
+    let config = SynthConfig {
+        rig: RigPreset::Stereo,
+        duration_s: 1.0,
+        extrinsics: false,
+        lidar_hz: 0.0,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let options = EvalOptions::new(
+        vec![(
+            input.clone(),
+            LogRole {
+                pose: true,
+                discovery: true,
+            },
+        )],
+        PredictorChoice::GroundTruth,
+    );
+    let error = evaluate(&options, |_| {}).unwrap_err().to_string();
+    assert!(
+        error.contains("no-extrinsics.mcap") && error.contains("ground"),
+        "{error}"
+    );
+}
