@@ -193,3 +193,98 @@ fn empty_and_non_finite_input() {
     let clustering = cluster(&frames, &DiscoveryConfig::default());
     assert_eq!(clustering.cameras.len(), 2);
 }
+
+/// A decoded frame with only what discovery reads.
+fn decoded(
+    camera: usize,
+    timestep: usize,
+    rig_from_cam: Option<Isometry3<f64>>,
+    focal_per_width: f64,
+) -> crate::pipeline::DecodedFrame {
+    let intrinsics = crate::camera::Intrinsics::centered(100, 80, focal_per_width * 100.0, 80.0);
+    crate::pipeline::DecodedFrame {
+        camera,
+        timestep,
+        timestamp_ns: timestep as u64 * 100_000_000,
+        ref_from_cam: Isometry3::identity(),
+        intrinsics: intrinsics.clone(),
+        rig_from_cam,
+        rig_intrinsics: Some(intrinsics),
+        points_cam: Vec::new(),
+        colors: Vec::new(),
+        confidence: Vec::new(),
+    }
+}
+
+#[test]
+fn run_discovery_joins_windows_of_different_scale() {
+    // Three overlapping unscaled windows, each normalized by a different scene depth: the run
+    // still finds three cameras, in rig units, and gives every frame its camera.
+    let rig = rig_of(RigPreset::Front3);
+    let mut discovery = super::RigDiscovery::new(DiscoveryConfig::default());
+    let mut noise = GaussianNoise::new(5);
+    for (window, depth_scale) in [0.8, 1.0, 1.3].into_iter().enumerate() {
+        let mut frames = Vec::new();
+        for timestep in 2 * window..2 * window + 4 {
+            for (camera, (rig_from_cam, focal)) in rig.iter().enumerate() {
+                let mut noisy = *rig_from_cam;
+                noisy.translation.vector =
+                    noisy.translation.vector * depth_scale + noise.normal_vector() * 0.0003;
+                // One frame of the middle window has no usable rig raymap.
+                let usable = !(window == 1 && timestep == 3 && camera == 2);
+                frames.push(decoded(camera, timestep, usable.then_some(noisy), *focal));
+            }
+        }
+        let cameras = crate::pipeline::WindowCameras {
+            window,
+            frames,
+            metres_per_unit: None,
+            metric: false,
+            failures: Vec::new(),
+            assumed_intrinsics: 0,
+        };
+        let clustering = discovery.add(&cameras).clustering;
+        assert_eq!(clustering.cameras.len(), 3, "window {window}");
+    }
+    let names: Vec<String> = ["front", "front_left", "front_right"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let found = discovery.finish(&names);
+    assert!(!found.metric);
+    assert_eq!(found.windows, 3);
+    assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
+    assert_eq!(found.cameras[0].log_camera.as_deref(), Some("front"));
+    // 8 timesteps x 3 cameras, each frame once (windows overlap by two timesteps).
+    assert_eq!(found.frames.len(), 24);
+    // Timestep 3 was first seen by window 0, where camera 2 had a rig raymap.
+    assert!(found.frames.iter().all(|f| f.camera.is_some()));
+    assert_eq!(found.channel_agreement_percent, Some(100.0));
+    // Rig units: the other cameras' mean distance from camera 0 is 1, directions as mounted.
+    let others: Vec<Isometry3<f64>> = found.cameras[1..]
+        .iter()
+        .map(|c| c.rig_from_cam())
+        .collect();
+    let mean = others
+        .iter()
+        .map(|p| p.translation.vector.norm())
+        .sum::<f64>()
+        / 2.0;
+    assert!((mean - 1.0).abs() < 1e-9, "mean distance {mean}");
+    for camera in &found.cameras[1..] {
+        let truth = match camera.log_camera.as_deref() {
+            Some("front_left") => rig[1].0,
+            Some("front_right") => rig[2].0,
+            other => panic!("unexpected camera {other:?}"),
+        };
+        let estimate = camera.rig_from_cam();
+        let direction = estimate
+            .translation
+            .vector
+            .normalize()
+            .angle(&truth.translation.vector.normalize())
+            .to_degrees();
+        assert!(direction < 1.0, "{:?}: {direction} deg", camera.log_camera);
+        assert!(estimate.rotation.angle_to(&truth.rotation).to_degrees() < 0.5);
+    }
+}
