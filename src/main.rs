@@ -149,6 +149,35 @@ enum Command {
     /// Benchmarks that print figures and ratios measured in one run.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Train Rig3R on synthetic rig windows rendered on the fly (paper §3.4 losses).
+    #[command(
+        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv, OUT/loss.png and OUT/model/\n(config.json + model.safetensors, for `rig3r process --model`). Scene seeds 1000.. are\ntrained on; 0..100 are held out for evaluation."
+    )]
+    Train {
+        /// Run directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Continue from a checkpoint directory or a run directory's newest checkpoint (its
+        /// configs are used; --steps still sets the total).
+        #[arg(long)]
+        resume: Option<PathBuf>,
+        /// Total optimizer steps.
+        #[arg(long)]
+        steps: Option<u64>,
+        #[arg(long, default_value_t = 8)]
+        frames_per_sample: usize,
+        /// Peak learning rate.
+        #[arg(long, default_value_t = 3e-4)]
+        lr: f64,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Model preset (small, large) or a model config.json.
+        #[arg(long, default_value = "small")]
+        config: String,
+        /// Full training config as JSON (TrainConfig); flags above override its fields.
+        #[arg(long)]
+        train_config: Option<PathBuf>,
+    },
 }
 
 #[derive(Subcommand)]
@@ -380,6 +409,34 @@ fn run(cli: Cli) -> Result<()> {
             };
             let report = rig3r::model::bench_forward(&options, &candle_core::Device::Cpu)?;
             println!("{report}");
+            Ok(())
+        }
+        Command::Train {
+            out,
+            resume,
+            steps,
+            frames_per_sample,
+            lr,
+            seed,
+            config,
+            train_config,
+        } => {
+            rig3r::model::tune_allocator();
+            let options = rig3r::train::TrainFlags {
+                out,
+                resume,
+                steps,
+                frames_per_sample,
+                lr,
+                seed,
+                model: config,
+                train_config,
+            }
+            .options()?;
+            let summary = rig3r::train::run_training(&options, |p| {
+                println!("{}", p.line());
+            })?;
+            println!("{summary}");
             Ok(())
         }
         Command::Bench(BenchCommand::Demux { log, repeat }) => {
