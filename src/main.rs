@@ -292,13 +292,32 @@ fn run(cli: Cli) -> Result<()> {
             report,
             rrd,
         } => {
+            #[cfg(not(feature = "rerun"))]
             if rrd.is_some() {
                 bail!(
-                    "--rrd needs the opt-in `rerun` cargo feature, which is not built yet; meanwhile Rerun opens the output directly (`rerun {}`) or converts it: `rerun mcap convert {} -o OUT.rrd`",
-                    output.display(),
+                    "--rrd needs the opt-in `rerun` cargo feature: build with `cargo build --release --features rerun`. Without it, Rerun opens the MCAP output directly: `rerun {}`",
                     output.display()
                 );
             }
+            #[cfg(feature = "rerun")]
+            let mut rrd_sink = match &rrd {
+                Some(path) => {
+                    let info = LogReader::open(&log)?.info;
+                    let reference = rig3r::rig::reference_camera(&info.cameras);
+                    let names: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
+                    // The world is turned z-up when the reference camera's mounting is known.
+                    let z_up = info.cameras[reference].base_from_cam.is_some();
+                    Some(rig3r::out::rrd::RrdSink::create(
+                        path,
+                        &[log.as_path(), output.as_path()],
+                        &names,
+                        reference,
+                        z_up,
+                        confidence,
+                    )?)
+                }
+                None => None,
+            };
             rig3r::model::tune_allocator();
             let options = rig3r::pipeline::ProcessOptions {
                 metadata,
@@ -341,21 +360,43 @@ fn run(cli: Cli) -> Result<()> {
                 })
             };
             let bar = rig3r::util::progress::bar(0, "windows");
-            let result = rig3r::pipeline::process(
-                &log,
-                &output,
-                predictor.as_mut(),
-                &options,
-                |done, total| {
-                    bar.set_length(total as u64);
-                    bar.set_position(done as u64);
-                    if bar.is_hidden() && (done % 10 == 0 || done == total) {
-                        tracing::info!("process: {done}/{total} windows");
-                    }
-                },
-            );
+            let mut run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| {
+                rig3r::pipeline::process_with_sink(
+                    &log,
+                    &output,
+                    predictor.as_mut(),
+                    &options,
+                    |done, total| {
+                        bar.set_length(total as u64);
+                        bar.set_position(done as u64);
+                        if bar.is_hidden() && (done % 10 == 0 || done == total) {
+                            tracing::info!("process: {done}/{total} windows");
+                        }
+                    },
+                    sink,
+                )
+            };
+            #[cfg(feature = "rerun")]
+            let result = match rrd_sink.as_mut() {
+                Some(sink) => run_with(sink),
+                None => run_with(&mut ()),
+            };
+            #[cfg(not(feature = "rerun"))]
+            let result = run_with(&mut ());
             bar.finish_and_clear();
             let run = result?;
+            #[cfg(feature = "rerun")]
+            let rrd_done = match (rrd_sink, &rrd) {
+                (Some(sink), Some(path)) => {
+                    let (frames, points) = sink.counts();
+                    sink.finish()?;
+                    Some(format!(
+                        "wrote {}: {frames} frames, {points} points",
+                        path.display()
+                    ))
+                }
+                _ => None,
+            };
             for warning in &run.warnings {
                 tracing::warn!("{warning}");
             }
@@ -375,6 +416,10 @@ fn run(cli: Cli) -> Result<()> {
             );
             for (stage, seconds, share) in run.times.shares() {
                 println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
+            }
+            #[cfg(feature = "rerun")]
+            if let Some(line) = rrd_done {
+                println!("{line}");
             }
             Ok(())
         }

@@ -28,6 +28,8 @@
 
 mod copy;
 mod encode;
+#[cfg(feature = "rerun")]
+pub mod rrd;
 #[cfg(test)]
 mod tests;
 
