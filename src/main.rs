@@ -438,7 +438,12 @@ fn run(cli: Cli) -> Result<()> {
                 (Some(dir), _, _) => PredictorChoice::ModelDir(dir),
                 (None, _, _) => PredictorChoice::DefaultModel,
             };
-            Ok(rig3r::eval::run::run_cli(&logs, held_out.as_deref(), predictor, json)?)
+            Ok(rig3r::eval::run::run_cli(
+                &logs,
+                held_out.as_deref(),
+                predictor,
+                json,
+            )?)
         }
         Command::Bench(BenchCommand::Model {
             small_frames,

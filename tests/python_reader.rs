@@ -33,11 +33,24 @@ fn check(encoding: WireEncoding, rig: RigPreset) {
     let Some(python) = python() else { return };
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join("drive.mcap");
-    let config = SynthConfig { rig, encoding, duration_s: 1.0, ..SynthConfig::default() };
+    let config = SynthConfig {
+        rig,
+        encoding,
+        duration_s: 1.0,
+        ..SynthConfig::default()
+    };
     synthesize(&config, &path, |_, _| {}).unwrap();
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/decode_all.py");
-    let output = Command::new(python).arg(script).arg(&path).output().unwrap();
-    assert!(output.status.success(), "python decoder failed: {}", String::from_utf8_lossy(&output.stderr));
+    let output = Command::new(python)
+        .arg(script)
+        .arg(&path)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "python decoder failed: {}",
+        String::from_utf8_lossy(&output.stderr)
+    );
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert_eq!(report["errors"].as_array().unwrap().len(), 0, "{report}");
     let info = LogReader::open(&path).unwrap().info;
@@ -49,9 +62,17 @@ fn check(encoding: WireEncoding, rig: RigPreset) {
             "{}: python decoded a different count ({report})",
             channel.topic
         );
-        assert_eq!(report["statistics"][&channel.topic].as_u64(), Some(channel.message_count));
+        assert_eq!(
+            report["statistics"][&channel.topic].as_u64(),
+            Some(channel.message_count)
+        );
     }
-    let python_total: u64 = report["counts"].as_object().unwrap().values().filter_map(|v| v.as_u64()).sum();
+    let python_total: u64 = report["counts"]
+        .as_object()
+        .unwrap()
+        .values()
+        .filter_map(|v| v.as_u64())
+        .sum();
     assert_eq!(python_total, info.total_messages);
 }
 

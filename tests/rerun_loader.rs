@@ -317,27 +317,61 @@ fn rerun_reads_a_process_output() {
     };
     let dir = tempfile::tempdir().expect("tempdir");
     let input = dir.path().join("drive.mcap");
-    let config = SynthConfig { rig: RigPreset::Stereo, duration_s: 1.0, ..SynthConfig::default() };
+    let config = SynthConfig {
+        rig: RigPreset::Stereo,
+        duration_s: 1.0,
+        ..SynthConfig::default()
+    };
     synthesize(&config, &input, |_, _| {}).expect("synth");
     let info = rig3r::log::LogReader::open(&input).expect("open").info;
     let mut predictor =
-        rig3r::pipeline::GroundTruthPredictor::new(&info, rig3r::model::ModelConfig::small()).expect("double");
+        rig3r::pipeline::GroundTruthPredictor::new(&info, rig3r::model::ModelConfig::small())
+            .expect("double");
     let mcap = dir.path().join("out.mcap");
-    rig3r::pipeline::process(&input, &mcap, &mut predictor, &Default::default(), |_, _| {}).expect("process");
+    rig3r::pipeline::process(
+        &input,
+        &mcap,
+        &mut predictor,
+        &Default::default(),
+        |_, _| {},
+    )
+    .expect("process");
     let rrd = dir.path().join("out.rrd");
     let (mcap_s, rrd_s) = (mcap.to_string_lossy(), rrd.to_string_lossy());
     rerun(&python, &["mcap", "convert", &mcap_s, "-o", &rrd_s]);
     let printed = rerun(&python, &["rrd", "print", &rrd_s]);
     let expected: [(&str, &[&str]); 4] = [
-        ("/rig3r/tf", &["Transform3D:parent_frame", "Transform3D:child_frame", "Transform3D:translation"]),
-        ("/rig3r/trajectory", &["InstancePoses3D:translations", "InstancePoses3D:quaternions"]),
-        ("/rig3r/front_left/points", &["Points3D:positions", "Points3D:colors"]),
-        ("/rig3r/front_right/calibration", &["Pinhole:image_from_camera", "Pinhole:resolution"]),
+        (
+            "/rig3r/tf",
+            &[
+                "Transform3D:parent_frame",
+                "Transform3D:child_frame",
+                "Transform3D:translation",
+            ],
+        ),
+        (
+            "/rig3r/trajectory",
+            &[
+                "InstancePoses3D:translations",
+                "InstancePoses3D:quaternions",
+            ],
+        ),
+        (
+            "/rig3r/front_left/points",
+            &["Points3D:positions", "Points3D:colors"],
+        ),
+        (
+            "/rig3r/front_right/calibration",
+            &["Pinhole:image_from_camera", "Pinhole:resolution"],
+        ),
     ];
     for (entity, columns) in expected {
         let found = printed_columns(&printed, entity);
         for column in columns {
-            assert!(found.iter().any(|c| c == column), "{entity}: no {column} in {found:?}");
+            assert!(
+                found.iter().any(|c| c == column),
+                "{entity}: no {column} in {found:?}"
+            );
         }
     }
 }

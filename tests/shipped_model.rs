@@ -15,30 +15,62 @@ fn model_dir() -> std::path::PathBuf {
 
 #[test]
 fn shipped_model_reproduces_its_model_card_on_one_held_out_log() {
-    let card: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(model_dir().join("card-check.json")).expect("card-check.json")).expect("json");
-    let log = held_out_set().into_iter().find(|l| l.file_name == card["log"].as_str().unwrap_or_default()).expect("held-out log");
+    let card: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(model_dir().join("card-check.json")).expect("card-check.json"),
+    )
+    .expect("json");
+    let log = held_out_set()
+        .into_iter()
+        .find(|l| l.file_name == card["log"].as_str().unwrap_or_default())
+        .expect("held-out log");
     let dir = tempfile::tempdir().unwrap();
     let path = dir.path().join(&log.file_name);
     synthesize(&log.config, &path, |_, _| {}).unwrap();
-    let options = EvalOptions::new(vec![(path, log.role)], PredictorChoice::ModelDir(model_dir()));
+    let options = EvalOptions::new(
+        vec![(path, log.role)],
+        PredictorChoice::ModelDir(model_dir()),
+    );
     let report = evaluate(&options, |_| {}).unwrap();
     for key in ["none", "all"] {
-        let measured = report.pose_row(key).and_then(|r| r.metrics.as_ref()).map(|m| m.maa30).expect("row");
+        let measured = report
+            .pose_row(key)
+            .and_then(|r| r.metrics.as_ref())
+            .map(|m| m.maa30)
+            .expect("row");
         let recorded = card["maa30"][key].as_f64().expect("recorded mAA");
-        assert!((measured - recorded).abs() < 0.05, "{key}: mAA@30 {measured} here, {recorded} in the model card");
+        assert!(
+            (measured - recorded).abs() < 0.05,
+            "{key}: mAA@30 {measured} here, {recorded} in the model card"
+        );
     }
 }
 
 #[test]
 fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
-    let model = Rig3r::load_dir(&model_dir(), &candle_core::Device::Cpu).expect("shipped model loads");
+    let model =
+        Rig3r::load_dir(&model_dir(), &candle_core::Device::Cpu).expect("shipped model loads");
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("drive.mcap");
-    let config = rig3r::synth::SynthConfig { duration_s: 1.0, ..Default::default() };
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 1.0,
+        ..Default::default()
+    };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let mut predictor = ModelPredictor { model, name: "models/default".into() };
-    let report = process(&input, &dir.path().join("out.mcap"), &mut predictor, &ProcessOptions::default(), |_, _| {}).unwrap();
-    assert_eq!(report.frames_posed, report.frames_in_log, "every frame gets a pose");
+    let mut predictor = ModelPredictor {
+        model,
+        name: "models/default".into(),
+    };
+    let report = process(
+        &input,
+        &dir.path().join("out.mcap"),
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(
+        report.frames_posed, report.frames_in_log,
+        "every frame gets a pose"
+    );
     assert!(report.metric);
 }
