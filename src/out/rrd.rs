@@ -32,13 +32,14 @@ use rerun::{
 
 use crate::out::sanitize_name;
 use crate::pipeline::{DecodedFrame, PipelineError, WindowOutput, WindowSink};
+use crate::util::atomic_file::AtomicFile;
 
 /// Logs every window of a run into a Rerun recording.
 pub struct RrdSink {
     rec: Option<RecordingStream>,
-    temporary: PathBuf,
+    /// The recording's file until `finish` renames it into place (dropped unfinished: removed).
+    file: Option<AtomicFile>,
     destination: PathBuf,
-    committed: bool,
     /// Entity path per camera index, e.g. "world/cam/front".
     entities: Vec<String>,
     reference: usize,
@@ -47,13 +48,6 @@ pub struct RrdSink {
     last_reference_timestep: Option<usize>,
     frames: u64,
     points: u64,
-}
-
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => a == b,
-    }
 }
 
 /// A recording error, said once (an error with a `source` is printed with its chain).
@@ -74,26 +68,9 @@ impl RrdSink {
         z_up: bool,
         confidence_threshold: f32,
     ) -> Result<Self, PipelineError> {
-        for input in inputs {
-            if same_file(destination, input) {
-                return Err(io_error(
-                    destination,
-                    format!(
-                        "{} is an input or output of the run; refusing to overwrite it",
-                        input.display()
-                    ),
-                ));
-            }
-        }
-        let dir = destination
-            .parent()
-            .filter(|p| !p.as_os_str().is_empty())
-            .unwrap_or(Path::new("."));
-        let name = destination
-            .file_name()
-            .map(|n| n.to_string_lossy().to_string())
-            .unwrap_or_else(|| "out.rrd".into());
-        let temporary = dir.join(format!(".{name}.{}.partial", std::process::id()));
+        let file =
+            AtomicFile::reserve(destination, inputs).map_err(|e| io_error(destination, e))?;
+        let temporary = file.temporary_path().to_path_buf();
         let rec = RecordingStreamBuilder::new("rig3r")
             .save(&temporary)
             .map_err(|e| io_error(&temporary, e))?;
@@ -109,9 +86,8 @@ impl RrdSink {
         }
         let sink = RrdSink {
             rec: Some(rec),
-            temporary,
+            file: Some(file),
             destination: destination.to_path_buf(),
-            committed: false,
             entities,
             reference,
             confidence_threshold,
@@ -221,19 +197,18 @@ impl RrdSink {
         rec.flush_blocking().map_err(|e| self.error(e))?;
         // The last handle: dropping it closes the file sink (writes the footer, joins its thread).
         drop(rec);
-        std::fs::rename(&self.temporary, &self.destination)
-            .map_err(|e| self.error(format!("cannot rename {}: {e}", self.temporary.display())))?;
-        self.committed = true;
-        Ok(())
+        match self.file.take() {
+            Some(file) => file.commit().map_err(|e| self.error(e)),
+            None => Ok(()),
+        }
     }
 }
 
 impl Drop for RrdSink {
     fn drop(&mut self) {
-        if !self.committed {
-            drop(self.rec.take());
-            let _ = std::fs::remove_file(&self.temporary);
-        }
+        // Close the recording before the unfinished file is removed.
+        drop(self.rec.take());
+        drop(self.file.take());
     }
 }
 

@@ -14,11 +14,9 @@ pub struct AtomicFile {
 }
 
 impl AtomicFile {
-    /// Create the temporary file. Refuses when `destination` is one of `inputs`.
-    pub fn create(
-        destination: &Path,
-        inputs: &[&Path],
-    ) -> std::io::Result<(AtomicFile, BufWriter<File>)> {
+    /// Reserve a temporary path beside `destination` for a writer that opens files by path.
+    /// Refuses when `destination` is one of `inputs`.
+    pub fn reserve(destination: &Path, inputs: &[&Path]) -> std::io::Result<AtomicFile> {
         for input in inputs {
             if same_file(destination, input) {
                 return Err(std::io::Error::new(
@@ -39,20 +37,31 @@ impl AtomicFile {
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_else(|| "out".into());
         let temporary = dir.join(format!(".{name}.{}.partial", std::process::id()));
-        let file = File::create(&temporary).map_err(|e| {
+        Ok(AtomicFile {
+            temporary,
+            destination: destination.to_path_buf(),
+            committed: false,
+        })
+    }
+
+    /// Create the temporary file. Refuses when `destination` is one of `inputs`.
+    pub fn create(
+        destination: &Path,
+        inputs: &[&Path],
+    ) -> std::io::Result<(AtomicFile, BufWriter<File>)> {
+        let atomic = AtomicFile::reserve(destination, inputs)?;
+        let file = File::create(&atomic.temporary).map_err(|e| {
             std::io::Error::new(
                 e.kind(),
-                format!("cannot create {}: {e}", temporary.display()),
+                format!("cannot create {}: {e}", atomic.temporary.display()),
             )
         })?;
-        Ok((
-            AtomicFile {
-                temporary,
-                destination: destination.to_path_buf(),
-                committed: false,
-            },
-            BufWriter::with_capacity(1 << 20, file),
-        ))
+        Ok((atomic, BufWriter::with_capacity(1 << 20, file)))
+    }
+
+    /// Where the content is written until `commit`.
+    pub fn temporary_path(&self) -> &Path {
+        &self.temporary
     }
 
     pub fn commit(mut self) -> std::io::Result<()> {
