@@ -163,6 +163,15 @@ fn ground_truth_raymaps_recover_the_stereo_trajectory() {
     ground_truth_run(RigPreset::Stereo, TrajectoryKind::StopAndGo, 13);
 }
 
+/// The small network with seeded random weights (plumbing checks).
+fn random_predictor(seed: u64) -> ModelPredictor {
+    let model = Rig3r::new_random(&ModelConfig::small(), seed, &candle_core::Device::Cpu).unwrap();
+    ModelPredictor {
+        model,
+        name: "random".into(),
+    }
+}
+
 fn messages_by_topic(path: &Path) -> BTreeMap<String, Vec<(u64, Vec<u8>)>> {
     let bytes = std::fs::read(path).unwrap();
     let mut topics: BTreeMap<String, Vec<(u64, Vec<u8>)>> = BTreeMap::new();
@@ -187,12 +196,7 @@ fn random_model_end_to_end_poses_every_frame_and_copies_the_input() {
         ..SynthConfig::default()
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let cfg = ModelConfig::small();
-    let model = Rig3r::new_random(&cfg, 5, &candle_core::Device::Cpu).unwrap();
-    let mut predictor = ModelPredictor {
-        model,
-        name: "random".into(),
-    };
+    let mut predictor = random_predictor(5);
     let report = process(
         &input,
         &output,
@@ -254,11 +258,7 @@ fn log_without_calibration_runs_unstructured_and_says_so() {
         ..SynthConfig::default()
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
-    let mut predictor = ModelPredictor {
-        model,
-        name: "random".into(),
-    };
+    let mut predictor = random_predictor(1);
     let report = process(
         &input,
         &output,
@@ -281,11 +281,7 @@ fn log_without_calibration_runs_unstructured_and_says_so() {
         metadata: Some(MetadataSelection::ALL),
         ..Default::default()
     };
-    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
-    let mut predictor = ModelPredictor {
-        model,
-        name: "random".into(),
-    };
+    let mut predictor = random_predictor(1);
     let err = process(
         &input,
         &dir.path().join("b.mcap"),
@@ -317,11 +313,7 @@ fn output_equal_to_input_is_refused_and_input_untouched() {
     )
     .unwrap();
     let before = std::fs::read(&input).unwrap();
-    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
-    let mut predictor = ModelPredictor {
-        model,
-        name: "random".into(),
-    };
+    let mut predictor = random_predictor(1);
     let err = process(
         &input,
         &input,
@@ -358,11 +350,7 @@ fn log_without_synchronized_frames_is_a_clear_error() {
         &no_cameras,
     )
     .ok();
-    let model = Rig3r::new_random(&ModelConfig::small(), 1, &candle_core::Device::Cpu).unwrap();
-    let mut predictor = ModelPredictor {
-        model,
-        name: "random".into(),
-    };
+    let mut predictor = random_predictor(1);
     let result = process(
         &input,
         &dir.path().join("out.mcap"),
