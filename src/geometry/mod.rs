@@ -6,6 +6,10 @@
 //!
 //! Degenerate input (too few points, collinear points, zero weights,
 //! non-finite values) gives a [`GeometryError`], never a panic.
+//!
+//! Only 3x3 SVDs and 2x2 least squares occur here, so nalgebra does them;
+//! `faer` (DESIGN.md's choice for dense decompositions) would add build time
+//! for no gain until a large dense problem appears.
 
 pub mod align;
 pub mod raymap;
