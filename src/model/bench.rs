@@ -7,9 +7,9 @@ use std::time::Instant;
 use candle_core::{Device, Tensor};
 
 use super::config::ModelConfig;
-use super::flops::flops_per_forward;
+use super::flops::{flops_per_forward, FlopCount};
 use super::metadata::FrameMetadata;
-use super::rig3r::{ModelInput, Rig3r};
+use super::rig3r::{ModelInput, Rig3r, StageSeconds};
 use super::ModelError;
 
 /// What to benchmark.
@@ -53,6 +53,10 @@ pub struct BenchRow {
     pub gflops: f64,
     /// `flops / min_s` in GFLOP/s: best of N, like the matmul reference.
     pub best_gflops: f64,
+    /// FLOPs by stage.
+    pub stage_flops: FlopCount,
+    /// Median seconds of each stage over the timed passes.
+    pub stage_seconds: StageSeconds,
 }
 
 /// Benchmark results; `Display` prints a table.
@@ -141,7 +145,25 @@ fn bench_model(
         .collect::<Result<Vec<_>, _>>()?;
     times.sort_by(f64::total_cmp);
     let median_s = times[times.len() / 2];
-    let flops = flops_per_forward(cfg, frames).total();
+    let stage_flops = flops_per_forward(cfg, frames);
+    let flops = stage_flops.total();
+    // Stage breakdown from separate passes, so the timed passes above stay
+    // free of the extra clock reads.
+    let stages = (0..repeats.max(1))
+        .map(|_| model.forward_stage_seconds(&input))
+        .collect::<Result<Vec<_>, _>>()?;
+    let median = |pick: fn(&StageSeconds) -> f64| {
+        let mut values: Vec<f64> = stages.iter().map(pick).collect();
+        values.sort_by(f64::total_cmp);
+        values[values.len() / 2]
+    };
+    let stage_seconds = StageSeconds {
+        encoder: median(|s| s.encoder),
+        metadata: median(|s| s.metadata),
+        decoder: median(|s| s.decoder),
+        point_head: median(|s| s.point_head),
+        raymap_heads: median(|s| s.raymap_heads),
+    };
     Ok(BenchRow {
         preset: preset.to_string(),
         frames,
@@ -151,6 +173,8 @@ fn bench_model(
         min_s: times[0],
         gflops: flops as f64 / median_s / 1e9,
         best_gflops: flops as f64 / times[0] / 1e9,
+        stage_flops,
+        stage_seconds,
     })
 }
 
@@ -227,6 +251,34 @@ impl fmt::Display for BenchReport {
                 100.0 * row.gflops / self.matmul_gflops,
                 100.0 * row.best_gflops / self.matmul_gflops
             )?;
+        }
+        for row in &self.rows {
+            writeln!(
+                f,
+                "{} {} frames by stage (median):  {:>8} {:>6} {:>8} {:>8} {:>7}",
+                row.preset, row.frames, "seconds", "share", "GFLOP", "GFLOP/s", "/matmul"
+            )?;
+            let (s, fl) = (&row.stage_seconds, &row.stage_flops);
+            let total_s = s.encoder + s.metadata + s.decoder + s.point_head + s.raymap_heads;
+            for (name, seconds, flops) in [
+                ("encoder", s.encoder, fl.encoder),
+                ("metadata", s.metadata, fl.metadata),
+                ("decoder", s.decoder, fl.decoder),
+                ("DPT point head", s.point_head, fl.point_head),
+                ("raymap heads", s.raymap_heads, fl.raymap_heads),
+            ] {
+                let rate = flops as f64 / seconds.max(1e-12) / 1e9;
+                writeln!(
+                    f,
+                    "  {:<30} {:>8.4} {:>5.0}% {:>8.2} {:>8.1} {:>6.0}%",
+                    name,
+                    seconds,
+                    100.0 * seconds / total_s.max(1e-12),
+                    flops as f64 / 1e9,
+                    rate,
+                    100.0 * rate / self.matmul_gflops
+                )?;
+            }
         }
         Ok(())
     }

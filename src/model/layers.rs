@@ -28,13 +28,15 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Self> {
+        Self::with_std(in_dim, out_dim, LINEAR_INIT_STD, vb)
+    }
+
+    /// Weights drawn with standard deviation `stdev` (biases zero).
+    pub fn with_std(in_dim: usize, out_dim: usize, stdev: f64, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints(
             (out_dim, in_dim),
             "weight",
-            Init::Randn {
-                mean: 0.0,
-                stdev: LINEAR_INIT_STD,
-            },
+            Init::Randn { mean: 0.0, stdev },
         )?;
         let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
         Ok(Self { weight, bias })

@@ -28,6 +28,9 @@ pub struct FrameMetadata {
 
 /// Std of the learned null embeddings at init.
 const NULL_INIT_STD: f64 = 0.02;
+/// Std of the rig raymap projection at init: 1/sqrt(6 inputs), so a unit
+/// ray direction maps to O(1) outputs.
+const RIG_PROJ_INIT_STD: f64 = 0.408;
 
 #[derive(Debug, Clone)]
 pub struct MetadataEmbedding {
@@ -62,7 +65,10 @@ impl MetadataEmbedding {
             null_camera: vb.get_with_hints(part_dim, "null_camera", null_init)?,
             null_time: vb.get_with_hints(part_dim, "null_time", null_init)?,
             null_rig: vb.get_with_hints(part_dim, "null_rig", null_init)?,
-            rig_proj: Linear::new(6, part_dim, vb.pp("rig_proj"))?,
+            // Unit-scale outputs like the sine-cosine parts: at the usual 0.02
+            // the rig signal started 30x weaker than the others and training
+            // took thousands of steps to grow it (measured: rig loss flat).
+            rig_proj: Linear::with_std(6, part_dim, RIG_PROJ_INIT_STD, vb.pp("rig_proj"))?,
             part_dim,
             time_scale: cfg.time_embed_scale,
             patch: cfg.patch_size,

@@ -33,7 +33,8 @@ pub use flops::{flops_per_forward, FlopCount};
 pub use metadata::FrameMetadata;
 pub use ops::OpsMode;
 pub use rig3r::{
-    FramePrediction, ModelInput, ParamCount, Prediction, Rig3r, CONFIG_FILE, WEIGHTS_FILE,
+    FramePrediction, ModelInput, ParamCount, Prediction, Rig3r, StageSeconds, CONFIG_FILE,
+    WEIGHTS_FILE,
 };
 
 /// Errors of the model stage.

@@ -3,6 +3,7 @@
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
+use std::time::Instant;
 
 use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::var_builder::SimpleBackend;
@@ -100,6 +101,17 @@ pub struct Rig3r {
     /// Every parameter by name, as fetched at construction (for saving).
     params: BTreeMap<String, Tensor>,
     ops_mode: OpsMode,
+}
+
+/// Wall time of each stage of one forward pass (seconds; CPU timings are
+/// exact, GPU ones only where each stage synchronizes).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct StageSeconds {
+    pub encoder: f64,
+    pub metadata: f64,
+    pub decoder: f64,
+    pub point_head: f64,
+    pub raymap_heads: f64,
 }
 
 /// Parameter counts of one model.
@@ -364,6 +376,38 @@ impl Rig3r {
             confidence,
             pose_raymap,
             rig_raymap,
+        })
+    }
+
+    /// Seconds spent in each stage of one forward (the same computation as
+    /// [`Rig3r::forward`]), for the benchmark's breakdown.
+    pub fn forward_stage_seconds(&self, input: &ModelInput) -> Result<StageSeconds, ModelError> {
+        self.validate_input(input)?;
+        let mode = self.ops_mode;
+        let clock = Instant::now();
+        let images = input.images.to_device(&self.device)?.to_dtype(DType::F32)?;
+        let images = ((images * 2.0)? - 1.0)?;
+        let tokens = self.encoder.forward(&images, mode)?;
+        let encoder = clock.elapsed().as_secs_f64();
+        let meta = self.metadata.forward(&input.frames, &self.device)?;
+        let tokens = (tokens + meta)?;
+        let metadata = clock.elapsed().as_secs_f64() - encoder;
+        let decoded = self.decoder.forward(&tokens, mode)?;
+        let decoder = clock.elapsed().as_secs_f64() - encoder - metadata;
+        let point_head_out = self.point_head.forward(&decoded.hooks, mode)?;
+        let point_head = clock.elapsed().as_secs_f64() - encoder - metadata - decoder;
+        let pose = self.pose_head.forward(&decoded.tokens, mode)?;
+        let rig = self.rig_head.forward(&decoded.tokens, mode)?;
+        let raymap_heads =
+            clock.elapsed().as_secs_f64() - encoder - metadata - decoder - point_head;
+        self.device.synchronize()?;
+        drop((point_head_out, pose, rig));
+        Ok(StageSeconds {
+            encoder,
+            metadata,
+            decoder,
+            point_head,
+            raymap_heads,
         })
     }
 
