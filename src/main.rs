@@ -151,7 +151,7 @@ enum Command {
     Bench(BenchCommand),
     /// Train Rig3R on synthetic rig windows rendered on the fly (paper §3.4 losses).
     #[command(
-        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv, OUT/loss.png and OUT/model/\n(config.json + model.safetensors, for `rig3r process --model`). Scene seeds 1000.. are\ntrained on; 0..100 are held out for evaluation."
+        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv, OUT/loss.png and OUT/model/\n(config.json + model.safetensors, for `rig3r process --model`). Scene seeds 1000.. are\ntrained on; 0..100 are held out for evaluation."
     )]
     Train {
         /// Run directory.
@@ -177,6 +177,13 @@ enum Command {
         /// Full training config as JSON (TrainConfig); flags above override its fields.
         #[arg(long)]
         train_config: Option<PathBuf>,
+        /// An MCAP log with ground truth (ego poses, extrinsics, calibration, lidar) to train
+        /// on besides synthetic windows; repeat for several.
+        #[arg(long = "log", value_name = "LOG")]
+        logs: Vec<PathBuf>,
+        /// Fraction of samples drawn from the --log logs [default: 0.5 with logs].
+        #[arg(long)]
+        log_fraction: Option<f64>,
     },
 }
 
@@ -470,6 +477,8 @@ fn run(cli: Cli) -> Result<()> {
             seed,
             config,
             train_config,
+            logs,
+            log_fraction,
         } => {
             rig3r::model::tune_allocator();
             let options = rig3r::train::TrainFlags {
@@ -481,6 +490,8 @@ fn run(cli: Cli) -> Result<()> {
                 seed,
                 model: config,
                 train_config,
+                logs,
+                log_fraction,
             }
             .options()?;
             let summary = rig3r::train::run_training(&options, |p| {

@@ -4,3 +4,4 @@
 
 pub mod metrics;
 pub mod run;
+pub mod truth;

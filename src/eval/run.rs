@@ -34,15 +34,14 @@ use super::metrics::{
     cluster_assignment, point_metrics, pose_metrics, rig_id_accuracy, rig_maa, PointMetrics,
     PoseMetrics,
 };
-use crate::camera::Intrinsics;
+use super::truth::GroundTruth;
 use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
-use crate::log::{interpolate_pose, LogInfo, LogReader, TimedPose};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
     process_with_sink, GroundTruthPredictor, ModelPredictor, PipelineError, ProcessOptions,
     WindowOutput, WindowPredictor, WindowSink,
 };
-use crate::rig::{reference_camera, MetadataSelection, WindowConfig};
+use crate::rig::{MetadataSelection, WindowConfig};
 use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
 
 /// Speed (m/s) of the constant-velocity reference row: the mean speed of the
@@ -274,101 +273,6 @@ fn settings() -> Vec<(&'static str, &'static str, MetadataSelection)> {
 const STATIC_REFERENCE: &str = "reference: rig at its first pose (no image)";
 const VELOCITY_REFERENCE: &str = "reference: straight ahead at 10 m/s (no image)";
 
-/// Ground truth of one log.
-struct Truth {
-    ego: Vec<TimedPose>,
-    base_from_cam: Vec<Isometry3<f64>>,
-    intrinsics: Vec<Option<Intrinsics>>,
-    /// Ground-truth rig_from_cam (rig = reference camera).
-    rig_from_cam: Vec<Isometry3<f64>>,
-    /// Lidar scans in the world: (stamp, points).
-    lidar_world: Vec<(u64, Vec<Point3<f64>>)>,
-}
-
-impl Truth {
-    fn load(path: &Path) -> Result<(Truth, LogInfo, Vec<String>), EvalError> {
-        let reader = LogReader::open(path)?;
-        let info = reader.info.clone();
-        let mut notes = Vec::new();
-        if info.ego_trajectory.is_empty() {
-            return Err(EvalError::Input(format!(
-                "{}: no ground-truth ego poses (a dynamic transform to the rig's base frame); eval needs ground truth",
-                path.display()
-            )));
-        }
-        let mut base_from_cam = Vec::new();
-        for camera in &info.cameras {
-            base_from_cam.push(camera.base_from_cam.ok_or_else(|| {
-                EvalError::Input(format!(
-                    "{}: camera {} has no extrinsics; eval needs ground-truth extrinsics",
-                    path.display(),
-                    camera.name
-                ))
-            })?);
-        }
-        let reference = reference_camera(&info.cameras);
-        let base_from_ref = base_from_cam[reference];
-        let rig_from_cam = base_from_cam
-            .iter()
-            .map(|b| base_from_ref.inverse() * b)
-            .collect();
-        let base_frame = info.cameras.iter().find_map(|c| c.base_frame.clone());
-        let mut lidar_world = Vec::new();
-        let clouds = reader.point_clouds()?;
-        let mut skipped = 0usize;
-        for cloud in clouds {
-            let world_from_sensor = match info.transforms.static_root_from(&cloud.frame_id) {
-                Some((root, base_from_sensor)) if Some(&root) == base_frame.as_ref() => {
-                    interpolate_pose(&info.ego_trajectory, cloud.stamp_ns)
-                        .map(|world_from_base| world_from_base * base_from_sensor)
-                }
-                _ if Some(&cloud.frame_id) == info.world_frame.as_ref() => {
-                    Some(Isometry3::identity())
-                }
-                _ if Some(&cloud.frame_id) == base_frame.as_ref() => {
-                    interpolate_pose(&info.ego_trajectory, cloud.stamp_ns)
-                }
-                _ => None,
-            };
-            let Some(world_from_sensor) = world_from_sensor else {
-                skipped += 1;
-                continue;
-            };
-            let points = cloud
-                .points
-                .iter()
-                .map(|p| world_from_sensor * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64))
-                .collect();
-            lidar_world.push((cloud.stamp_ns, points));
-        }
-        if skipped > 0 {
-            notes.push(format!(
-                "{}: {skipped} point clouds could not be placed in the world (frame not linked to the ego pose)",
-                path.display()
-            ));
-        }
-        Ok((
-            Truth {
-                ego: info.ego_trajectory.clone(),
-                base_from_cam,
-                intrinsics: info.cameras.iter().map(|c| c.intrinsics.clone()).collect(),
-                rig_from_cam,
-                lidar_world,
-            },
-            info,
-            notes,
-        ))
-    }
-
-    fn world_from_base(&self, t_ns: u64) -> Option<Isometry3<f64>> {
-        interpolate_pose(&self.ego, t_ns)
-    }
-
-    fn world_from_cam(&self, camera: usize, t_ns: u64) -> Option<Isometry3<f64>> {
-        Some(self.world_from_base(t_ns)? * self.base_from_cam.get(camera)?)
-    }
-}
-
 /// A pose that fails every threshold (for frames the pipeline did not pose).
 fn missing_pose() -> Isometry3<f64> {
     Isometry3::from_parts(
@@ -392,7 +296,7 @@ struct RunScores {
 }
 
 struct EvalSink<'a> {
-    truth: &'a Truth,
+    truth: &'a GroundTruth,
     scores: RunScores,
     references: bool,
     points: bool,
@@ -753,7 +657,7 @@ pub fn evaluate(
     let mut by_rig: BTreeMap<usize, (RunScores, usize, Vec<f64>)> = BTreeMap::new();
     let mut run_index = 0usize;
     for (path, role) in &options.logs {
-        let (truth, info, log_notes) = Truth::load(path)?;
+        let (truth, info, log_notes) = GroundTruth::load(path)?;
         notes.extend(log_notes);
         let cameras = info.cameras.len();
         for (label, method, selection) in settings() {

@@ -112,6 +112,16 @@ impl Default for SynthSampleConfig {
     }
 }
 
+/// MCAP logs with ground truth mixed into training.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+pub struct LogSamplesConfig {
+    /// Logs with ego poses, extrinsics, calibration and lidar (`rig3r eval`'s
+    /// ground truth). Empty: synthetic windows only.
+    pub paths: Vec<std::path::PathBuf>,
+    /// Fraction of samples drawn from the logs (the rest are synthetic).
+    pub fraction: f64,
+}
+
 /// Everything a training run needs besides the model config.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainConfig {
@@ -126,6 +136,10 @@ pub struct TrainConfig {
     pub loss: LossWeights,
     pub optimizer: OptimizerConfig,
     pub synth: SynthSampleConfig,
+    /// Logs with ground truth; absent in configs written before logs were
+    /// supported, which then train on synthetic windows only.
+    #[serde(default)]
+    pub logs: LogSamplesConfig,
     /// Steps between checkpoints (0: only at the end).
     pub checkpoint_every: u64,
     /// Checkpoints kept on disk (older ones are deleted); 0 keeps all.
@@ -142,6 +156,7 @@ impl Default for TrainConfig {
             loss: LossWeights::default(),
             optimizer: OptimizerConfig::default(),
             synth: SynthSampleConfig::default(),
+            logs: LogSamplesConfig::default(),
             checkpoint_every: 500,
             keep_checkpoints: 3,
         }
@@ -172,6 +187,18 @@ impl TrainConfig {
         }
         if !(self.synth.focal_jitter >= 1.0 && self.synth.max_source_scale >= 1.0) {
             return fail("focal_jitter and max_source_scale must be >= 1".into());
+        }
+        if !(0.0..=1.0).contains(&self.logs.fraction) {
+            return fail("logs.fraction must be in [0, 1]".into());
+        }
+        if !self.logs.paths.is_empty() && self.logs.fraction == 0.0 {
+            return fail("training logs are given but logs.fraction is 0".into());
+        }
+        if self.logs.paths.is_empty() && self.logs.fraction > 0.0 {
+            return fail(format!(
+                "logs.fraction is {} but no training logs are given",
+                self.logs.fraction
+            ));
         }
         let opt = &self.optimizer;
         if !(opt.lr.is_finite() && opt.lr >= 0.0) {

@@ -17,6 +17,7 @@
 pub mod adamw;
 pub mod augment;
 pub mod config;
+pub mod log_source;
 pub mod loss;
 pub mod plot;
 pub mod run;
@@ -28,9 +29,10 @@ mod tests;
 
 pub use adamw::AdamW;
 pub use config::{
-    LossWeights, OptimizerConfig, SynthSampleConfig, TrainConfig, EVAL_SEED_END, TRAIN_SEED_COUNT,
-    TRAIN_SEED_START,
+    LogSamplesConfig, LossWeights, OptimizerConfig, SynthSampleConfig, TrainConfig, EVAL_SEED_END,
+    TRAIN_SEED_COUNT, TRAIN_SEED_START,
 };
+pub use log_source::{LogSource, MixedSource};
 pub use loss::{compute_losses, LossValues, Losses, Targets};
 pub use run::{run_training, StepProgress, TrainFlags, TrainOptions, TrainSummary};
 pub use sample::{SampleSource, SynthSource, TrainingSample};

@@ -11,6 +11,7 @@ use std::time::Instant;
 use candle_core::Device;
 
 use super::config::TrainConfig;
+use super::log_source::{LogSource, MixedSource};
 use super::loss::LossValues;
 use super::plot::write_loss_plot;
 use super::sample::{SampleSource, SynthSource, TrainingSample};
@@ -135,7 +136,7 @@ pub fn run_training(
         Some(path) => {
             let checkpoint = resolve_checkpoint(path)?;
             let state = read_checkpoint_state(&checkpoint)?;
-            let source = synth_source(&state.train_config, &state.model_config);
+            let source = sample_source(&state.train_config, &state.model_config)?;
             tracing::info!("resuming {} at step {}", checkpoint.display(), state.step);
             Trainer::resume(&checkpoint, source, options.steps, &device)?
         }
@@ -144,7 +145,7 @@ pub fn run_training(
             if let Some(steps) = options.steps {
                 config.steps = steps;
             }
-            let source = synth_source(&config, &options.model);
+            let source = sample_source(&config, &options.model)?;
             Trainer::new(config, options.model.clone(), source, &device)?
         }
     };
@@ -229,6 +230,28 @@ pub fn synth_source(config: &TrainConfig, model: &ModelConfig) -> Arc<dyn Sample
     ))
 }
 
+/// The config's sample source: synthetic windows, mixed with windows from
+/// the configured logs when there are any (the logs are decoded here).
+pub fn sample_source(
+    config: &TrainConfig,
+    model: &ModelConfig,
+) -> Result<Arc<dyn SampleSource>, TrainError> {
+    if config.logs.paths.is_empty() {
+        return Ok(synth_source(config, model));
+    }
+    let logs = LogSource::open(
+        &config.logs.paths,
+        model,
+        config.frames_per_sample,
+        config.synth.clone(),
+    )?;
+    Ok(Arc::new(MixedSource {
+        synth: SynthSource::new(model, config.frames_per_sample, config.synth.clone()),
+        logs,
+        log_fraction: config.logs.fraction,
+    }))
+}
+
 /// The `rig3r train` flags, turned into [`TrainOptions`] by [`TrainFlags::options`].
 #[derive(Debug, Clone)]
 pub struct TrainFlags {
@@ -242,6 +265,10 @@ pub struct TrainFlags {
     pub model: String,
     /// A TrainConfig JSON file; the flags override its fields.
     pub train_config: Option<PathBuf>,
+    /// Logs with ground truth to mix in (replace the config's when given).
+    pub logs: Vec<PathBuf>,
+    /// Fraction of samples from `logs` (default 0.5 when logs are given).
+    pub log_fraction: Option<f64>,
 }
 
 impl TrainFlags {
@@ -257,6 +284,12 @@ impl TrainFlags {
         config.frames_per_sample = self.frames_per_sample;
         config.optimizer.lr = self.lr;
         config.seed = self.seed;
+        if !self.logs.is_empty() {
+            config.logs.paths = self.logs.clone();
+            config.logs.fraction = self.log_fraction.unwrap_or(0.5);
+        } else if let Some(fraction) = self.log_fraction {
+            config.logs.fraction = fraction;
+        }
         config.validate()?;
         let model = match ModelConfig::preset(&self.model) {
             Ok(model) => model,

@@ -303,23 +303,34 @@ impl SynthSource {
     /// Draws labels and dropout for `frames` frames of a rig with
     /// `rig_cameras` cameras.
     pub fn metadata_plan(&self, rng: &mut Rng, frames: usize, rig_cameras: usize) -> MetadataPlan {
-        let range = self.config.label_range.max(frames).max(rig_cameras);
-        // The reference keeps label 0 as at inference (the rig stage numbers
-        // frames 0..N); the others get distinct labels from the larger
-        // range, ascending in window order like the inference numbering.
-        let mut rest = distinct_labels(rng, 1, range.max(frames), frames.saturating_sub(1));
-        rest.sort_unstable();
-        let mut frame_labels = vec![0];
-        frame_labels.extend(rest);
-        let camera_labels = distinct_labels(rng, 0, range, rig_cameras);
-        let p = self.config.metadata_dropout;
-        MetadataPlan {
-            frame_labels,
-            camera_labels,
-            keep_camera: !rng.chance(p),
-            keep_time: !rng.chance(p),
-            keep_rig: !rng.chance(p),
-        }
+        metadata_plan(rng, &self.config, frames, rig_cameras)
+    }
+}
+
+/// Labels and dropout decisions for `frames` frames of a rig with
+/// `rig_cameras` cameras (shared by every sample source).
+pub fn metadata_plan(
+    rng: &mut Rng,
+    config: &SynthSampleConfig,
+    frames: usize,
+    rig_cameras: usize,
+) -> MetadataPlan {
+    let range = config.label_range.max(frames).max(rig_cameras);
+    // The reference keeps label 0 as at inference (the rig stage numbers
+    // frames 0..N); the others get distinct labels from the larger
+    // range, ascending in window order like the inference numbering.
+    let mut rest = distinct_labels(rng, 1, range.max(frames), frames.saturating_sub(1));
+    rest.sort_unstable();
+    let mut frame_labels = vec![0];
+    frame_labels.extend(rest);
+    let camera_labels = distinct_labels(rng, 0, range, rig_cameras);
+    let p = config.metadata_dropout;
+    MetadataPlan {
+        frame_labels,
+        camera_labels,
+        keep_camera: !rng.chance(p),
+        keep_time: !rng.chance(p),
+        keep_rig: !rng.chance(p),
     }
 }
 
