@@ -286,15 +286,20 @@ impl RaymapHead {
         let (n, _, _) = tokens.dims3()?;
         let (rows, cols) = self.grid;
         let p = self.patch;
+        let rays = self.rays.forward(tokens, mode)?;
+        let center = self.center.forward(&tokens.mean(1)?, mode)?;
+        if mode == OpsMode::Fused {
+            if let Some(raymap) = super::cpu_kernels::assemble_raymap(&rays, &center, self.grid, p)?
+            {
+                return Ok(raymap);
+            }
+        }
         // (N, rows, cols, p, p, 3) -> (N, rows, p, cols, p, 3) = (N, H, W, 3)
-        let directions = self
-            .rays
-            .forward(tokens, mode)?
+        let directions = rays
             .reshape((n, rows, cols, p, p, 3))?
             .permute((0, 1, 3, 2, 4, 5))?
             .reshape((n, rows * p, cols * p, 3))?;
         let directions = ops::normalize_last_dim(&directions)?;
-        let center = self.center.forward(&tokens.mean(1)?, mode)?;
         let center = center
             .reshape((n, 1, 1, 3))?
             .broadcast_as((n, rows * p, cols * p, 3))?;
