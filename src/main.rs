@@ -142,6 +142,10 @@ enum Command {
         /// Use the logs' ground-truth raymaps instead of a model (checks the evaluation itself).
         #[arg(long, conflicts_with_all = ["model", "random_weights"])]
         ground_truth_raymaps: bool,
+        /// Pointmap table: leave out points below this confidence (1 + exp(x) > 1, so the
+        /// default 1 scores every point on the image).
+        #[arg(long, default_value_t = rig3r::eval::run::EVAL_CONFIDENCE_THRESHOLD)]
+        confidence: f32,
         /// Print JSON for machines.
         #[arg(long)]
         json: bool,
@@ -436,6 +440,7 @@ fn run(cli: Cli) -> Result<()> {
             model,
             random_weights,
             ground_truth_raymaps,
+            confidence,
             json,
         } => {
             use rig3r::eval::run::PredictorChoice;
@@ -449,6 +454,7 @@ fn run(cli: Cli) -> Result<()> {
                 &logs,
                 held_out.as_deref(),
                 predictor,
+                confidence,
                 json,
             )?)
         }

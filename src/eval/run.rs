@@ -188,13 +188,19 @@ pub struct EvalOptions {
     pub confidence_threshold: f32,
 }
 
+/// Default confidence threshold of the pointmap table: every predicted
+/// point on the image counts (confidences are 1 + exp(x) > 1), as a pointmap
+/// benchmark scores the whole prediction; `process` keeps its own, higher
+/// default for what it writes.
+pub const EVAL_CONFIDENCE_THRESHOLD: f32 = 1.0;
+
 impl EvalOptions {
     pub fn new(logs: Vec<(PathBuf, LogRole)>, predictor: PredictorChoice) -> Self {
         EvalOptions {
             logs,
             predictor,
             window: WindowConfig::default(),
-            confidence_threshold: ProcessOptions::default().confidence_threshold,
+            confidence_threshold: EVAL_CONFIDENCE_THRESHOLD,
         }
     }
 }
@@ -253,6 +259,8 @@ pub struct EvalReport {
     pub time: Vec<TimeRow>,
     pub notes: Vec<String>,
     pub total_s: f64,
+    /// Points with confidence below this were left out of the pointmap table.
+    pub point_confidence_threshold: f32,
 }
 
 /// The metadata settings of the tables: label, method name, selection.
@@ -826,6 +834,7 @@ pub fn evaluate(
         time,
         notes,
         total_s: started.elapsed().as_secs_f64(),
+        point_confidence_threshold: options.confidence_threshold,
     })
 }
 
@@ -895,7 +904,8 @@ impl fmt::Display for EvalReport {
         writeln!(f)?;
         writeln!(
             f,
-            "Pointmap (Table 2): metres, predicted points Sim(3)-aligned by camera centres, against lidar"
+            "Pointmap (Table 2): metres, predicted points (confidence >= {}) Sim(3)-aligned by camera centres, against lidar",
+            self.point_confidence_threshold
         )?;
         writeln!(
             f,
@@ -964,6 +974,7 @@ pub fn run_cli(
     logs: &[PathBuf],
     held_out: Option<&Path>,
     predictor: PredictorChoice,
+    confidence_threshold: f32,
     json: bool,
 ) -> Result<(), EvalError> {
     crate::model::tune_allocator();
@@ -988,9 +999,9 @@ pub fn run_cli(
             )));
         }
     }
-    let report = evaluate(&EvalOptions::new(all, predictor), |line| {
-        tracing::info!("{line}")
-    })?;
+    let mut options = EvalOptions::new(all, predictor);
+    options.confidence_threshold = confidence_threshold;
+    let report = evaluate(&options, |line| tracing::info!("{line}"))?;
     if json {
         let text = serde_json::to_string_pretty(&report)
             .map_err(|e| EvalError::Input(format!("writing JSON: {e}")))?;
