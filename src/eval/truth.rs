@@ -32,7 +32,7 @@ impl GroundTruth {
         let mut notes = Vec::new();
         if info.ego_trajectory.is_empty() {
             return Err(EvalError::Input(format!(
-                "{}: no ground-truth ego poses (a dynamic transform to the rig's base frame); eval needs ground truth",
+                "{}: no ground-truth ego poses (a dynamic transform to the rig's base frame); eval and training need ground truth",
                 path.display()
             )));
         }
@@ -40,7 +40,7 @@ impl GroundTruth {
         for camera in &info.cameras {
             base_from_cam.push(camera.base_from_cam.ok_or_else(|| {
                 EvalError::Input(format!(
-                    "{}: camera {} has no extrinsics; eval needs ground-truth extrinsics",
+                    "{}: camera {} has no extrinsics; eval and training need ground-truth extrinsics",
                     path.display(),
                     camera.name
                 ))
