@@ -64,7 +64,8 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub device: String,
     pub matmul_size: usize,
-    /// f32 matmul GFLOP/s measured in this run (best of 5).
+    /// f32 matmul GFLOP/s measured in this run (best of 5 before and 5
+    /// after the model passes).
     pub matmul_gflops: f64,
     pub rows: Vec<BenchRow>,
 }
@@ -181,7 +182,10 @@ fn bench_model(
 /// Times forward passes of the `small` (and optionally `large`) presets with
 /// random weights, and the matmul reference rate, on `device`.
 pub fn bench_forward(options: &BenchOptions, device: &Device) -> Result<BenchReport, ModelError> {
-    let matmul = matmul_gflops(device, options.matmul_size, 5)?;
+    // The reference rate is measured before and after the model passes and
+    // the best kept: one measurement at the start swung between 210 and 310
+    // GFLOP/s from run to run on a shared machine, and the ratio with it.
+    let matmul_before = matmul_gflops(device, options.matmul_size, 5)?;
     let mut rows = vec![bench_model(
         "small",
         &ModelConfig::small(),
@@ -200,6 +204,7 @@ pub fn bench_forward(options: &BenchOptions, device: &Device) -> Result<BenchRep
             device,
         )?);
     }
+    let matmul = matmul_before.max(matmul_gflops(device, options.matmul_size, 5)?);
     Ok(BenchReport {
         device: format!("{device:?}"),
         matmul_size: options.matmul_size,
