@@ -483,6 +483,57 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resu
     Ok(Some(Tensor::from_vec(out, xs.dims(), xs.device())?))
 }
 
+/// Raymap head output in one pass: per-patch ray values (N, P, p*p*3) and
+/// one centre per frame (N, 3) -> (N, H, W, 6) `[unit direction, centre]`,
+/// the same as reshape + permute + normalize + broadcast + cat, which as
+/// separate candle ops cost more than the head's matmuls. `None` where the
+/// CPU kernel does not apply.
+pub fn assemble_raymap(
+    rays: &Tensor,
+    centres: &Tensor,
+    grid: (usize, usize),
+    patch: usize,
+) -> Result<Option<Tensor>> {
+    let (n, patches, per_patch) = rays.dims3()?;
+    let (rows, cols) = grid;
+    if patches != rows * cols || per_patch != patch * patch * 3 || centres.dims() != [n, 3] {
+        candle_core::bail!(
+            "raymap head: rays {:?} and centres {:?} do not fit a {rows}x{cols} grid of {patch}-pixel patches",
+            rays.dims(),
+            centres.dims()
+        );
+    }
+    let (Some(rays_view), Some(centres_view)) = (cpu_view(rays), cpu_view(centres)) else {
+        return Ok(None);
+    };
+    let (ray_values, centre_values) = (rays_view.values(), centres_view.values());
+    let (h, w) = (rows * patch, cols * patch);
+    let mut out = vec![0f32; n * h * w * 6];
+    out.par_chunks_mut(h * w * 6)
+        .enumerate()
+        .for_each(|(frame, frame_out)| {
+            let centre = &centre_values[frame * 3..frame * 3 + 3];
+            let frame_rays =
+                &ray_values[frame * patches * per_patch..(frame + 1) * patches * per_patch];
+            for y in 0..h {
+                let (r, py) = (y / patch, y % patch);
+                for x in 0..w {
+                    let (c, px) = (x / patch, x % patch);
+                    let at = (r * cols + c) * per_patch + (py * patch + px) * 3;
+                    let d = &frame_rays[at..at + 3];
+                    // Same epsilon as ops::normalize_last_dim.
+                    let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-12).sqrt();
+                    let o = &mut frame_out[(y * w + x) * 6..(y * w + x + 1) * 6];
+                    o[0] = d[0] / norm;
+                    o[1] = d[1] / norm;
+                    o[2] = d[2] / norm;
+                    o[3..6].copy_from_slice(centre);
+                }
+            }
+        });
+    Ok(Some(Tensor::from_vec(out, (n, h, w, 6), rays.device())?))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -581,55 +632,4 @@ mod tests {
         let reference = xs.gelu().expect("candle gelu");
         assert!(diff(gelu_out, reference) < 1e-5);
     }
-}
-
-/// Raymap head output in one pass: per-patch ray values (N, P, p*p*3) and
-/// one centre per frame (N, 3) -> (N, H, W, 6) `[unit direction, centre]`,
-/// the same as reshape + permute + normalize + broadcast + cat, which as
-/// separate candle ops cost more than the head's matmuls. `None` where the
-/// CPU kernel does not apply.
-pub fn assemble_raymap(
-    rays: &Tensor,
-    centres: &Tensor,
-    grid: (usize, usize),
-    patch: usize,
-) -> Result<Option<Tensor>> {
-    let (n, patches, per_patch) = rays.dims3()?;
-    let (rows, cols) = grid;
-    if patches != rows * cols || per_patch != patch * patch * 3 || centres.dims() != [n, 3] {
-        candle_core::bail!(
-            "raymap head: rays {:?} and centres {:?} do not fit a {rows}x{cols} grid of {patch}-pixel patches",
-            rays.dims(),
-            centres.dims()
-        );
-    }
-    let (Some(rays_view), Some(centres_view)) = (cpu_view(rays), cpu_view(centres)) else {
-        return Ok(None);
-    };
-    let (ray_values, centre_values) = (rays_view.values(), centres_view.values());
-    let (h, w) = (rows * patch, cols * patch);
-    let mut out = vec![0f32; n * h * w * 6];
-    out.par_chunks_mut(h * w * 6)
-        .enumerate()
-        .for_each(|(frame, frame_out)| {
-            let centre = &centre_values[frame * 3..frame * 3 + 3];
-            let frame_rays =
-                &ray_values[frame * patches * per_patch..(frame + 1) * patches * per_patch];
-            for y in 0..h {
-                let (r, py) = (y / patch, y % patch);
-                for x in 0..w {
-                    let (c, px) = (x / patch, x % patch);
-                    let at = (r * cols + c) * per_patch + (py * patch + px) * 3;
-                    let d = &frame_rays[at..at + 3];
-                    // Same epsilon as ops::normalize_last_dim.
-                    let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-12).sqrt();
-                    let o = &mut frame_out[(y * w + x) * 6..(y * w + x + 1) * 6];
-                    o[0] = d[0] / norm;
-                    o[1] = d[1] / norm;
-                    o[2] = d[2] / norm;
-                    o[3..6].copy_from_slice(centre);
-                }
-            }
-        });
-    Ok(Some(Tensor::from_vec(out, (n, h, w, 6), rays.device())?))
 }

@@ -18,8 +18,8 @@ use nalgebra::Point3;
 use super::augment::augment_image;
 use super::config::SynthSampleConfig;
 use super::sample::{
-    assemble, metadata_plan, shuffle, RenderedFrame, RenderedWindow, SampleFrame, SampleSource,
-    SynthSource, TrainingSample,
+    assemble, metadata_plan, shuffle, window_slots, RenderedFrame, RenderedWindow, SampleFrame,
+    SampleSource, SynthSource, TrainingSample,
 };
 use super::TrainError;
 use crate::camera::Intrinsics;
@@ -44,6 +44,8 @@ const MIN_LIDAR_DEPTH_M: f64 = 0.3;
 #[derive(Debug, Clone)]
 struct LogCamera {
     name: String,
+    /// Source calibration size -> model size.
+    letterbox: Letterbox,
     model_intrinsics: Intrinsics,
     /// H×W, 1 on the source image.
     valid: Vec<u8>,
@@ -122,6 +124,7 @@ impl TrainingLog {
                 .collect();
             cameras.push(LogCamera {
                 name: camera.name.clone(),
+                letterbox,
                 model_intrinsics: letterbox.intrinsics_to_model(&intrinsics),
                 valid,
                 frames: Vec::with_capacity(camera.frame_count as usize),
@@ -152,13 +155,7 @@ impl TrainingLog {
                 skipped += 1;
                 continue;
             }
-            let letterbox = Letterbox::new(
-                intrinsics.width,
-                intrinsics.height,
-                width as u32,
-                height as u32,
-            )?;
-            let boxed = letterbox.apply(&frame.image)?;
+            let boxed = cameras[frame.camera].letterbox.apply(&frame.image)?;
             cameras[frame.camera]
                 .frames
                 .push((frame.timestamp_ns, boxed.colors));
@@ -284,12 +281,7 @@ impl LogSource {
         let span = (timesteps - 1) * stride;
         let start = (rng.next_u64() % (ref_times.len() - span) as u64) as usize;
 
-        let mut slots: Vec<(usize, usize)> = (0..timesteps)
-            .flat_map(|t| chosen.iter().map(move |&c| (t, c)))
-            .collect();
-        shuffle(rng, &mut slots);
-        slots.truncate(frames);
-        slots.sort_unstable();
+        let slots = window_slots(rng, timesteps, &chosen, frames);
 
         let mut gathered = Vec::with_capacity(slots.len());
         for (timestep, camera_index) in slots {
@@ -452,8 +444,13 @@ mod tests {
         let dir = tempfile::tempdir().expect("tempdir");
         let (path, synth) = synth_log(dir.path(), 5.0);
         let cfg = model();
-        let source =
-            LogSource::open(&[path.clone()], &cfg, 6, SynthSampleConfig::default()).expect("open");
+        let source = LogSource::open(
+            std::slice::from_ref(&path),
+            &cfg,
+            6,
+            SynthSampleConfig::default(),
+        )
+        .expect("open");
         assert!(
             source.describe().contains("1 logs"),
             "{}",
@@ -539,8 +536,13 @@ mod tests {
     fn logs_without_lidar_or_calibration_are_refused_by_name() {
         let dir = tempfile::tempdir().expect("tempdir");
         let (path, _) = synth_log(dir.path(), 0.0);
-        let err = LogSource::open(&[path.clone()], &model(), 6, SynthSampleConfig::default())
-            .expect_err("no lidar");
+        let err = LogSource::open(
+            std::slice::from_ref(&path),
+            &model(),
+            6,
+            SynthSampleConfig::default(),
+        )
+        .expect_err("no lidar");
         let text = err.to_string();
         assert!(
             text.contains("train.mcap") && text.contains("lidar"),

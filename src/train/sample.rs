@@ -166,6 +166,23 @@ pub fn shuffle<T>(rng: &mut Rng, items: &mut [T]) {
     }
 }
 
+/// Which (timestep, camera) pairs make a window: all of them, or a random
+/// `frames` of them when the grid is larger; sorted by timestep, camera.
+pub fn window_slots(
+    rng: &mut Rng,
+    timesteps: usize,
+    cameras: &[usize],
+    frames: usize,
+) -> Vec<(usize, usize)> {
+    let mut slots: Vec<(usize, usize)> = (0..timesteps)
+        .flat_map(|t| cameras.iter().map(move |&c| (t, c)))
+        .collect();
+    shuffle(rng, &mut slots);
+    slots.truncate(frames);
+    slots.sort_unstable();
+    slots
+}
+
 /// Synthetic training windows rendered with the procedural street scene.
 #[derive(Debug, Clone)]
 pub struct SynthSource {
@@ -244,14 +261,7 @@ impl SynthSource {
         let trajectory = Trajectory::new(kind, speed, scene_seed);
         let scene = Scene::generate(scene_seed, &trajectory, end_s);
 
-        // Which (timestep, camera) pairs make the window: all of them, or a
-        // random `frames` of them when the grid is larger.
-        let mut slots: Vec<(usize, usize)> = (0..timesteps)
-            .flat_map(|t| chosen.iter().map(move |&c| (t, c)))
-            .collect();
-        shuffle(rng, &mut slots);
-        slots.truncate(frames);
-        slots.sort_unstable();
+        let slots = window_slots(rng, timesteps, &chosen, frames);
 
         let mut rendered = Vec::with_capacity(slots.len());
         for (timestep, camera) in slots {
