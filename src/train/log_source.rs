@@ -18,7 +18,7 @@ use nalgebra::Point3;
 use super::augment::augment_image;
 use super::config::SynthSampleConfig;
 use super::sample::{
-    assemble, metadata_plan, shuffle, window_slots, RenderedFrame, RenderedWindow, SampleFrame,
+    shuffle, shuffle_and_assemble, window_slots, RenderedFrame, RenderedWindow, SampleFrame,
     SampleSource, SynthSource, TrainingSample,
 };
 use super::TrainError;
@@ -350,16 +350,8 @@ impl SampleSource for LogSource {
     fn sample(&self, seed: u64, step: u64, index: usize) -> Result<TrainingSample, TrainError> {
         // A stream distinct from the synthetic source's for the same triple.
         let mut rng = SynthSource::rng(seed ^ 0x4C4F_4753, step, index);
-        let mut window = self.gather_frames(&mut rng)?;
-        shuffle(&mut rng, &mut window.frames);
-        let rig_cameras = window
-            .frames
-            .iter()
-            .map(|f| f.info.camera + 1)
-            .max()
-            .unwrap_or(1);
-        let plan = metadata_plan(&mut rng, &self.config, window.frames.len(), rig_cameras);
-        assemble(&window, &plan, self.height, self.width)
+        let window = self.gather_frames(&mut rng)?;
+        shuffle_and_assemble(&mut rng, window, &self.config, self.height, self.width)
     }
 
     fn describe(&self) -> String {

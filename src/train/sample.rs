@@ -347,17 +347,8 @@ pub fn metadata_plan(
 impl SampleSource for SynthSource {
     fn sample(&self, seed: u64, step: u64, index: usize) -> Result<TrainingSample, TrainError> {
         let mut rng = Self::rng(seed, step, index);
-        let mut window = self.render_frames(&mut rng)?;
-        // Random order, and with it a random reference frame (paper §3.4).
-        shuffle(&mut rng, &mut window.frames);
-        let rig_cameras = window
-            .frames
-            .iter()
-            .map(|f| f.info.camera + 1)
-            .max()
-            .unwrap_or(1);
-        let plan = self.metadata_plan(&mut rng, window.frames.len(), rig_cameras);
-        assemble(&window, &plan, self.height, self.width)
+        let window = self.render_frames(&mut rng)?;
+        shuffle_and_assemble(&mut rng, window, &self.config, self.height, self.width)
     }
 
     fn describe(&self) -> String {
@@ -370,6 +361,27 @@ impl SampleSource for SynthSource {
             TRAIN_SEED_START + TRAIN_SEED_COUNT
         )
     }
+}
+
+/// Phase 2 of every sample source: shuffles the frames (a random order,
+/// and with it a random reference frame, paper §3.4), draws labels and
+/// dropout, and assembles the targets.
+pub fn shuffle_and_assemble(
+    rng: &mut Rng,
+    mut window: RenderedWindow,
+    config: &SynthSampleConfig,
+    height: usize,
+    width: usize,
+) -> Result<TrainingSample, TrainError> {
+    shuffle(rng, &mut window.frames);
+    let rig_cameras = window
+        .frames
+        .iter()
+        .map(|f| f.info.camera + 1)
+        .max()
+        .unwrap_or(1);
+    let plan = metadata_plan(rng, config, window.frames.len(), rig_cameras);
+    assemble(&window, &plan, height, width)
 }
 
 /// Pushes a raymap's directions (H×W×3) to `out` and returns its centre.
