@@ -1,7 +1,7 @@
 //! Prediction heads (paper §3.3): a DPT pointmap + confidence head and two
 //! raymap heads (pose, rig) with shared structure.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use super::config::ModelConfig;
@@ -84,10 +84,17 @@ impl Reassemble {
         Ok(Self { project, resample })
     }
 
-    fn forward(&self, map: &Tensor, mode: OpsMode) -> Result<Tensor> {
-        let xs = self.project.forward(map, mode)?;
+    /// Tokens (N, rows*cols, dec_dim) -> resampled map (N, out_ch, ., .).
+    fn forward(&self, tokens: &Tensor, grid: (usize, usize), mode: OpsMode) -> Result<Tensor> {
+        let (rows, cols) = grid;
+        let xs = match self.project.forward_tokens(tokens, rows, cols, mode)? {
+            Some(xs) => xs,
+            None => self
+                .project
+                .forward(&tokens_to_map(tokens, rows, cols)?, mode)?,
+        };
         match &self.resample {
-            Resample::Up(up) => up.forward(&xs),
+            Resample::Up(up) => up.forward(&xs, mode),
             Resample::Identity => Ok(xs),
             Resample::Down(down) => down.forward(&xs, mode),
         }
@@ -110,8 +117,8 @@ impl ResidualConvUnit {
     }
 
     fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
-        let hidden = self.conv1.forward(&xs.relu()?, mode)?;
-        xs + self.conv2.forward(&hidden.relu()?, mode)?
+        let hidden = self.conv1.forward_fused(xs, true, None, mode)?;
+        self.conv2.forward_fused(&hidden, true, Some(xs), mode)
     }
 }
 
@@ -229,11 +236,9 @@ impl DptHead {
 
     /// Hook tokens (4 × (N, P, dec_dim)) -> (pointmap (N,H,W,3), confidence (N,H,W)).
     pub fn forward(&self, hooks: &[Tensor], mode: OpsMode) -> Result<(Tensor, Tensor)> {
-        let (rows, cols) = self.grid;
         let mut stages = Vec::with_capacity(4);
         for ((tokens, reassemble), rn) in hooks.iter().zip(&self.reassemble).zip(&self.layer_rn) {
-            let map = tokens_to_map(tokens, rows, cols)?;
-            stages.push(rn.forward(&reassemble.forward(&map, mode)?, mode)?);
+            stages.push(rn.forward(&reassemble.forward(tokens, self.grid, mode)?, mode)?);
         }
         // Coarse to fine; each block upsamples to the next finer stage's size,
         // the finest to twice its own size.

@@ -174,23 +174,70 @@ impl Conv2d {
 }
 
 impl Conv2d {
-    /// In `Fused` mode, 3×3 stride-1 convs on the CPU use the gemm kernel of
-    /// `cpu_conv` (no backward); everything else uses candle's conv2d.
+    /// In `Fused` mode, CPU convs use `cpu_conv`'s kernels (no backward);
+    /// everything else uses candle's conv2d.
     pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        self.forward_fused(xs, false, None, mode)
+    }
+
+    /// A 1×1 conv of patch tokens (N, rows*cols, C) as the (N, C, rows, cols)
+    /// map they form; `None` where the CPU kernel does not apply (other
+    /// modes, devices or kernel sizes: the caller builds the map).
+    pub fn forward_tokens(
+        &self,
+        tokens: &Tensor,
+        rows: usize,
+        cols: usize,
+        mode: OpsMode,
+    ) -> Result<Option<Tensor>> {
+        if mode != OpsMode::Fused || self.stride != 1 {
+            return Ok(None);
+        }
+        let ys = cpu_conv::tokens_conv1x1(tokens, &self.weight, self.bias.as_ref(), rows, cols)?;
+        if let Some(ys) = &ys {
+            let (out_ch, in_ch, _, _) = self.weight.dims4()?;
+            let (n, _, h, w) = ys.dims4()?;
+            count_flops(2 * (n * h * w * out_ch * in_ch) as u64);
+        }
+        Ok(ys)
+    }
+
+    /// `conv(relu_input ? relu(x) : x) + residual`; on the CPU in `Fused`
+    /// mode the ReLU and the add happen inside the conv kernel.
+    pub fn forward_fused(
+        &self,
+        xs: &Tensor,
+        relu_input: bool,
+        residual: Option<&Tensor>,
+        mode: OpsMode,
+    ) -> Result<Tensor> {
         let (out_ch, in_ch, k, _) = self.weight.dims4()?;
-        let fast = match (mode, k, self.stride) {
-            (OpsMode::Fused, 3, 1) => cpu_conv::conv3x3_same(xs, &self.weight, self.bias.as_ref())?,
-            (OpsMode::Fused, 1, 1) => cpu_conv::conv1x1(xs, &self.weight, self.bias.as_ref())?,
+        let fast = match (mode, self.stride) {
+            (OpsMode::Fused, 1) => cpu_conv::conv_same_fused(
+                xs,
+                &self.weight,
+                self.bias.as_ref(),
+                relu_input,
+                residual,
+            )?,
+            (OpsMode::Fused, stride) if !relu_input && residual.is_none() => {
+                cpu_conv::conv3x3_strided(xs, &self.weight, self.bias.as_ref(), stride)?
+            }
             _ => None,
         };
         let ys = match fast {
             Some(ys) => ys,
             None => {
+                let xs = if relu_input { xs.relu()? } else { xs.clone() };
                 let ys = xs
                     .contiguous()?
                     .conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
-                match &self.bias {
+                let ys = match &self.bias {
                     Some(b) => ys.broadcast_add(&b.reshape((1, out_ch, 1, 1))?)?,
+                    None => ys,
+                };
+                match residual {
+                    Some(r) => (ys + r)?,
                     None => ys,
                 }
             }
@@ -219,11 +266,29 @@ impl PatchUpsample {
     }
 }
 
-impl Module for PatchUpsample {
-    fn forward(&self, xs: &Tensor) -> Result<Tensor> {
+impl PatchUpsample {
+    /// In `Fused` mode on the CPU, `cpu_conv::patch_upsample` (no backward).
+    pub fn forward(&self, xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
+        if mode == OpsMode::Fused {
+            if let Some(ys) = cpu_conv::patch_upsample(xs, &self.weight, &self.bias)? {
+                self.count(xs)?;
+                return Ok(ys);
+            }
+        }
+        self.forward_graph(xs)
+    }
+
+    fn count(&self, xs: &Tensor) -> Result<()> {
         let (in_ch, out_ch, k, _) = self.weight.dims4()?;
         let (n, _, h, w) = xs.dims4()?;
         count_flops(2 * (n * h * w * in_ch * out_ch * k * k) as u64);
+        Ok(())
+    }
+
+    fn forward_graph(&self, xs: &Tensor) -> Result<Tensor> {
+        let (in_ch, out_ch, k, _) = self.weight.dims4()?;
+        let (n, _, h, w) = xs.dims4()?;
+        self.count(xs)?;
         // (n*h*w, in) @ (in, out*k*k)
         let rows = xs.permute((0, 2, 3, 1))?.reshape((n * h * w, in_ch))?;
         let kernel = self.weight.reshape((in_ch, out_ch * k * k))?;

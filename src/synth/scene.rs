@@ -558,8 +558,8 @@ pub struct Primitive {
     pub material: Material,
 }
 
-/// A car driving along the road at a fixed lateral offset: `s(t) = start_s
-/// + speed * t`, or, when `follows_ego`, `start_s` ahead of the ego's own
+/// A car driving along the road at a fixed lateral offset:
+/// `s(t) = start_s + speed * t`, or, when `follows_ego`, `start_s` ahead of the ego's own
 /// arc length (a lead car that brakes and stops with the ego).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct MovingCar {

@@ -1,0 +1,460 @@
+//! Convolutions for f32 CPU tensors without candle's im2col.
+//!
+//! candle 0.11's CPU conv2d builds im2col tiles with scalar scattered writes
+//! and was ~60% of a small-model forward. Here the DPT's "same" 1×1 and 3×3
+//! convs run as a direct AVX-512 kernel (register-tiled, see `direct`), or
+//! where that is missing as accumulating gemm calls on a zero-padded copy;
+//! strided 3×3 convs as one gemm over a small patch matrix.
+//! No backward: used in `OpsMode::Fused` only.
+
+use std::borrow::Cow;
+
+use candle_core::{DType, Device, Result, Storage, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+#[cfg(target_arch = "x86_64")]
+mod direct;
+mod resample;
+#[cfg(test)]
+mod tests;
+
+pub use resample::{patch_upsample, resize_bilinear_align_corners, tokens_conv1x1};
+
+/// Borrows a contiguous f32 CPU tensor's values.
+fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<Option<R>> {
+    let (storage, layout) = t.storage_and_layout();
+    let Storage::Cpu(cpu) = &*storage else {
+        return Ok(None);
+    };
+    if t.dtype() != DType::F32 {
+        return Ok(None);
+    }
+    let Some((start, end)) = layout.contiguous_offsets() else {
+        return Ok(None);
+    };
+    let values = cpu.as_slice::<f32>()?;
+    f(&values[start..end]).map(Some)
+}
+
+/// One frame's (C_in, h, w) planes zero-padded by `pad` pixels, channel-major,
+/// so each row is one memcpy; `relu` applies ReLU on the way (fused: the
+/// DPT's residual units convolve relu(x)).
+fn pad_frame(input: &[f32], c_in: usize, h: usize, w: usize, pad: usize, relu: bool) -> Vec<f32> {
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    let plane = hp * wp;
+    let mut padded = vec![0f32; plane * c_in];
+    for c in 0..c_in {
+        let src = &input[c * h * w..(c + 1) * h * w];
+        let dst = &mut padded[c * plane..(c + 1) * plane];
+        for y in 0..h {
+            let at = (y + pad) * wp + pad;
+            let row = &mut dst[at..at + w];
+            row.copy_from_slice(&src[y * w..(y + 1) * w]);
+            if relu {
+                row.iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+        }
+    }
+    padded
+}
+
+/// A frame as the kernels read it: padded and ReLU'd where asked; a 1×1
+/// conv without ReLU reads its input as it is.
+fn prepare_frame(
+    frame: &[f32],
+    c_in: usize,
+    h: usize,
+    w: usize,
+    pad: usize,
+    relu: bool,
+) -> Cow<'_, [f32]> {
+    if pad == 0 && !relu {
+        Cow::Borrowed(frame)
+    } else {
+        Cow::Owned(pad_frame(frame, c_in, h, w, pad, relu))
+    }
+}
+
+/// The values a conv call works on, borrowed from contiguous f32 CPU tensors.
+struct ConvOperands<'a> {
+    /// (C_out, C_in, k, k).
+    weight: &'a [f32],
+    bias: Option<&'a [f32]>,
+    /// Added to the output; the output's shape.
+    residual: Option<&'a [f32]>,
+    /// Kernel size, 1 or 3 ("same" padding k/2).
+    kernel: usize,
+    c_in: usize,
+    c_out: usize,
+    h: usize,
+    w: usize,
+}
+
+/// Copies one frame's (c_out, rows) gemm result on a grid of row stride
+/// `grid_w` into (c_out, h, w) with bias and residual added.
+fn store_frame(
+    grid: &[f32],
+    grid_w: usize,
+    ops: &ConvOperands,
+    residual: Option<&[f32]>,
+    out: &mut [f32],
+) {
+    let (h, w) = (ops.h, ops.w);
+    let rows = grid.len() / ops.c_out;
+    for co in 0..ops.c_out {
+        let b = ops.bias.map_or(0.0, |b| b[co]);
+        let src = &grid[co * rows..(co + 1) * rows];
+        let plane = co * h * w..(co + 1) * h * w;
+        let skip = residual.map(|r| &r[plane.clone()]);
+        let dst = &mut out[plane];
+        for y in 0..h {
+            let row = &mut dst[y * w..(y + 1) * w];
+            for (d, s) in row.iter_mut().zip(&src[y * grid_w..y * grid_w + w]) {
+                *d = s + b;
+            }
+            if let Some(skip) = skip {
+                for (d, s) in row.iter_mut().zip(&skip[y * w..(y + 1) * w]) {
+                    *d += s;
+                }
+            }
+        }
+    }
+}
+
+/// One frame by gemm, the fallback where the direct kernel is missing.
+/// 3×3: on the padded grid (row stride wp = w+2), output pixel r = y*wp + x
+/// of tap (kh, kw) reads padded pixel r + kh*wp + kw, so each tap is one
+/// accumulating gemm over a shifted, contiguous pixel range and no patch
+/// matrix is built; only r with y < h, x < w are kept. 1×1: one gemm.
+fn gemm_conv_frame(
+    prepared: &[f32],
+    ops: &ConvOperands,
+    residual: Option<&[f32]>,
+    parallelism: Parallelism,
+    out: &mut [f32],
+) {
+    let (c_in, c_out, h, w, k) = (ops.c_in, ops.c_out, ops.h, ops.w, ops.kernel);
+    let wp = w + k - 1;
+    let plane = (h + k - 1) * wp;
+    let rows = (h - 1) * wp + w;
+    let mut grid = vec![0f32; c_out * rows];
+    for kh in 0..k {
+        for kw in 0..k {
+            let tap = kh * k + kw;
+            let offset = kh * wp + kw;
+            // SAFETY: lhs is `rows` x c_in, element (r, c) at
+            // offset + r + c*plane; the largest, offset + rows - 1 +
+            // (c_in-1)*plane, is inside `prepared` since offset + rows <= plane.
+            // rhs is the (c_in x c_out) tap of the (c_out, c_in, k, k) weight
+            // (strides k*k and k*k*c_in). dst is (rows x c_out), column stride rows.
+            unsafe {
+                gemm::gemm(
+                    rows,
+                    c_out,
+                    c_in,
+                    grid.as_mut_ptr(),
+                    rows as isize,
+                    1,
+                    tap != 0,
+                    prepared.as_ptr().add(offset),
+                    plane as isize,
+                    1,
+                    ops.weight.as_ptr().add(tap),
+                    (k * k * c_in) as isize,
+                    (k * k) as isize,
+                    1.0,
+                    1.0,
+                    false,
+                    false,
+                    false,
+                    parallelism,
+                );
+            }
+        }
+    }
+    store_frame(&grid, wp, ops, residual, out);
+}
+
+/// `conv(relu_input ? relu(x) : x) + bias + residual` for a k×k conv (k = 1
+/// or 3, stride 1, "same" padding) of (N, C_in, H, W) by (C_out, C_in, k, k),
+/// the ReLU fused into the input copy and the add into the output store.
+/// `None` where it does not apply (not f32 on the CPU, other kernel sizes).
+pub fn conv_same_fused(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    relu_input: bool,
+    residual: Option<&Tensor>,
+) -> Result<Option<Tensor>> {
+    conv_same_with(x, weight, bias, relu_input, residual, true)
+}
+
+fn conv_same_with(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    relu_input: bool,
+    residual: Option<&Tensor>,
+    allow_direct: bool,
+) -> Result<Option<Tensor>> {
+    let (n, c_in, h, w) = x.dims4()?;
+    let (c_out, _, k, k_w) = weight.dims4()?;
+    if k != k_w || (k != 1 && k != 3) {
+        return Ok(None);
+    }
+    if let Some(r) = residual {
+        if r.dims4()? != (n, c_out, h, w) {
+            return Err(candle_core::Error::Msg(format!(
+                "conv residual {:?} does not match output ({n}, {c_out}, {h}, {w})",
+                r.dims()
+            )));
+        }
+    }
+    let x = x.contiguous()?;
+    let weight = weight.contiguous()?;
+    let residual = residual.map(Tensor::contiguous).transpose()?;
+    let bias_values: Option<Vec<f32>> = match bias {
+        Some(b) => Some(b.to_vec1::<f32>()?),
+        None => None,
+    };
+    let computed = with_cpu_slice(&x, |input| {
+        with_cpu_slice(&weight, |kernel| {
+            let run = |residual_values: Option<&[f32]>| {
+                let ops = ConvOperands {
+                    weight: kernel,
+                    bias: bias_values.as_deref(),
+                    residual: residual_values,
+                    kernel: k,
+                    c_in,
+                    c_out,
+                    h,
+                    w,
+                };
+                conv_frames(input, &ops, n, relu_input, allow_direct)
+            };
+            match &residual {
+                Some(r) => with_cpu_slice(r, |values| Ok(run(Some(values)))),
+                None => Ok(Some(run(None))),
+            }
+        })
+    })?;
+    match computed.flatten().flatten() {
+        Some(out) => Ok(Some(Tensor::from_vec(out, (n, c_out, h, w), &Device::Cpu)?)),
+        None => Ok(None),
+    }
+}
+
+/// All frames of a "same" conv: frames in parallel where there are enough
+/// to keep every thread busy, else each frame's work split across threads.
+/// `allow_direct` false takes the gemm path even where AVX-512 is there (tests).
+fn conv_frames(
+    input: &[f32],
+    ops: &ConvOperands,
+    n: usize,
+    relu_input: bool,
+    allow_direct: bool,
+) -> Vec<f32> {
+    let (c_in, c_out, h, w) = (ops.c_in, ops.c_out, ops.h, ops.w);
+    let frame_in = c_in * h * w;
+    let frame_out = c_out * h * w;
+    let mut out = vec![0f32; n * frame_out];
+    let pad = ops.kernel / 2;
+    let prepared = |frame| prepare_frame(frame, c_in, h, w, pad, relu_input);
+    let parallel_frames = n >= rayon::current_num_threads();
+    #[cfg(target_arch = "x86_64")]
+    // Rows narrower than a 16-lane segment leave lanes idle; a 1×1 conv,
+    // which has no taps to amortize that over, is faster by gemm there.
+    let direct_pays = ops.kernel == 3 || w >= 16;
+    if allow_direct && direct_pays && direct::available() {
+        let taps = ops.kernel * ops.kernel;
+        let packed = direct::pack_weight(ops.weight, c_in, c_out, taps);
+        let bias: Vec<f32> = match ops.bias {
+            Some(b) => b.to_vec(),
+            None => vec![0.0; c_out],
+        };
+        let block_len = direct::OC_BLOCK * h * w;
+        let block_weights = c_in * taps * direct::OC_BLOCK;
+        // One oc block of one frame; `frame` indexes input and residual.
+        let block = |frame: usize, padded: &[f32], index: usize, o: &mut [f32]| {
+            let first = index * direct::OC_BLOCK;
+            let lanes = (c_out - first).min(direct::OC_BLOCK);
+            let planes =
+                frame * frame_out + first * h * w..frame * frame_out + (first + lanes) * h * w;
+            let residual = ops.residual.map(|r| &r[planes]);
+            let shape = direct::Shape {
+                kernel: ops.kernel,
+                lanes,
+                c_in,
+                h,
+                w,
+            };
+            // SAFETY: AVX-512F checked above; `padded` is (c_in, h+k-1,
+            // w+k-1), the packed block c_in*k*k*8 values, `o` and `residual`
+            // `lanes` planes of h*w.
+            unsafe {
+                direct::conv_block(
+                    padded,
+                    &packed[index * block_weights..(index + 1) * block_weights],
+                    &bias[first..first + lanes],
+                    &shape,
+                    residual,
+                    o,
+                )
+            };
+        };
+        if parallel_frames {
+            out.par_chunks_mut(frame_out)
+                .zip(input.par_chunks(frame_in))
+                .enumerate()
+                .for_each(|(frame, (o, i))| {
+                    let padded = prepared(i);
+                    for (index, o) in o.chunks_mut(block_len).enumerate() {
+                        block(frame, &padded, index, o);
+                    }
+                });
+        } else {
+            for (frame, (o, i)) in out
+                .chunks_mut(frame_out)
+                .zip(input.chunks(frame_in))
+                .enumerate()
+            {
+                let padded = prepared(i);
+                o.par_chunks_mut(block_len)
+                    .enumerate()
+                    .for_each(|(index, o)| block(frame, &padded, index, o));
+            }
+        }
+        return out;
+    }
+    let frame_residual = |frame: usize| {
+        ops.residual
+            .map(|r| &r[frame * frame_out..(frame + 1) * frame_out])
+    };
+    if parallel_frames {
+        out.par_chunks_mut(frame_out)
+            .zip(input.par_chunks(frame_in))
+            .enumerate()
+            .for_each(|(frame, (o, i))| {
+                gemm_conv_frame(
+                    &prepared(i),
+                    ops,
+                    frame_residual(frame),
+                    Parallelism::None,
+                    o,
+                )
+            });
+    } else {
+        for (frame, (o, i)) in out
+            .chunks_mut(frame_out)
+            .zip(input.chunks(frame_in))
+            .enumerate()
+        {
+            gemm_conv_frame(
+                &prepared(i),
+                ops,
+                frame_residual(frame),
+                Parallelism::Rayon(0),
+                o,
+            );
+        }
+    }
+    out
+}
+
+/// 3×3 conv with padding 1 and stride > 1 of (N, C_in, H, W): per frame a
+/// (C_in*9 x out pixels) patch matrix and one gemm with the (C_out, C_in*9)
+/// weight. The DPT's one strided conv has few output pixels, so the patch
+/// matrix is small. `None` where not f32 CPU.
+pub fn conv3x3_strided(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    stride: usize,
+) -> Result<Option<Tensor>> {
+    let (n, c_in, h, w) = x.dims4()?;
+    let (c_out, _, k, k_w) = weight.dims4()?;
+    if k != 3 || k_w != 3 || stride == 0 {
+        return Ok(None);
+    }
+    let (out_h, out_w) = ((h + 2 - 3) / stride + 1, (w + 2 - 3) / stride + 1);
+    let pixels = out_h * out_w;
+    let depth = c_in * 9;
+    let x = x.contiguous()?;
+    let weight = weight.contiguous()?;
+    let bias_values: Option<Vec<f32>> = match bias {
+        Some(b) => Some(b.to_vec1::<f32>()?),
+        None => None,
+    };
+    let computed = with_cpu_slice(&x, |input| {
+        with_cpu_slice(&weight, |kernel| {
+            let mut out = vec![0f32; n * c_out * pixels];
+            out.par_chunks_mut(c_out * pixels)
+                .zip(input.par_chunks(c_in * h * w))
+                .for_each(|(o, frame)| {
+                    // patches[(ci*9 + tap) * pixels + p], zero outside the image.
+                    let mut patches = vec![0f32; depth * pixels];
+                    for ci in 0..c_in {
+                        let plane = &frame[ci * h * w..(ci + 1) * h * w];
+                        for kh in 0..3 {
+                            for kw in 0..3 {
+                                let row = &mut patches[(ci * 9 + kh * 3 + kw) * pixels..][..pixels];
+                                for oy in 0..out_h {
+                                    let y = (oy * stride + kh).wrapping_sub(1);
+                                    if y >= h {
+                                        continue;
+                                    }
+                                    for ox in 0..out_w {
+                                        let x = (ox * stride + kw).wrapping_sub(1);
+                                        if x < w {
+                                            row[oy * out_w + ox] = plane[y * w + x];
+                                        }
+                                    }
+                                }
+                            }
+                        }
+                    }
+                    if let Some(b) = &bias_values {
+                        for (plane, &bias) in o.chunks_mut(pixels).zip(b) {
+                            plane.fill(bias);
+                        }
+                    }
+                    // SAFETY: dst (c_out x pixels) row-major in `o`, lhs the
+                    // (c_out x depth) row-major kernel, rhs (depth x pixels)
+                    // row-major `patches`; slices have exactly these sizes.
+                    unsafe {
+                        gemm::gemm(
+                            c_out,
+                            pixels,
+                            depth,
+                            o.as_mut_ptr(),
+                            1,
+                            pixels as isize,
+                            bias_values.is_some(),
+                            kernel.as_ptr(),
+                            1,
+                            depth as isize,
+                            patches.as_ptr(),
+                            1,
+                            pixels as isize,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            Parallelism::None,
+                        );
+                    }
+                });
+            Ok(out)
+        })
+    })?;
+    match computed.flatten() {
+        Some(out) => Ok(Some(Tensor::from_vec(
+            out,
+            (n, c_out, out_h, out_w),
+            &Device::Cpu,
+        )?)),
+        None => Ok(None),
+    }
+}

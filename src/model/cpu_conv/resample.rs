@@ -1,0 +1,218 @@
+//! DPT reassembly and resampling on the CPU: patch tokens to feature maps,
+//! kernel == stride transposed convs, bilinear resizing. No backward.
+
+use candle_core::{Device, Result, Tensor};
+use gemm::Parallelism;
+use rayon::prelude::*;
+
+use super::with_cpu_slice;
+
+/// 1×1 conv of patch tokens (N, P, C), read as the (N, C, rows, cols) map
+/// they form, by (C_out, C, 1, 1): per frame one gemm whose right operand
+/// is the frame's tokens as a transposed view, so the map is never
+/// transposed into memory. Returns (N, C_out, rows, cols); `None` where not
+/// f32 CPU.
+pub fn tokens_conv1x1(
+    tokens: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    rows: usize,
+    cols: usize,
+) -> Result<Option<Tensor>> {
+    let (n, p, c) = tokens.dims3()?;
+    let (c_out, c_w, k, k_w) = weight.dims4()?;
+    if p != rows * cols || c_w != c || k != 1 || k_w != 1 {
+        return Ok(None);
+    }
+    let tokens = tokens.contiguous()?;
+    let weight = weight.contiguous()?;
+    let bias_values: Option<Vec<f32>> = match bias {
+        Some(b) => Some(b.to_vec1::<f32>()?),
+        None => None,
+    };
+    let computed = with_cpu_slice(&tokens, |input| {
+        with_cpu_slice(&weight, |kernel| {
+            let mut out = vec![0f32; n * c_out * p];
+            out.par_chunks_mut(c_out * p)
+                .zip(input.par_chunks(p * c))
+                .for_each(|(o, frame)| {
+                    if let Some(b) = &bias_values {
+                        for (plane, &bias) in o.chunks_mut(p).zip(b) {
+                            plane.fill(bias);
+                        }
+                    }
+                    // SAFETY: dst (c_out x p) row-major in `o`; lhs the
+                    // (c_out x c) row-major kernel; rhs (c x p) with element
+                    // (ci, t) at t*c + ci in the frame's (p, c) tokens.
+                    unsafe {
+                        gemm::gemm(
+                            c_out,
+                            p,
+                            c,
+                            o.as_mut_ptr(),
+                            1,
+                            p as isize,
+                            bias_values.is_some(),
+                            kernel.as_ptr(),
+                            1,
+                            c as isize,
+                            frame.as_ptr(),
+                            c as isize,
+                            1,
+                            1.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            Parallelism::None,
+                        );
+                    }
+                });
+            Ok(out)
+        })
+    })?;
+    match computed.flatten() {
+        Some(out) => Ok(Some(Tensor::from_vec(
+            out,
+            (n, c_out, rows, cols),
+            &Device::Cpu,
+        )?)),
+        None => Ok(None),
+    }
+}
+
+/// Transposed conv with kernel == stride == `k` (DPT's reassemble
+/// upsampling) of (N, C, h, w) by (C, C_out, k, k) + bias: per frame one
+/// gemm into (C_out*k*k, h*w) and one pass that scatters each tap to its
+/// pixel of the (C_out, h*k, w*k) output with the bias added. `None` where
+/// not f32 CPU.
+pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Option<Tensor>> {
+    let (n, c, h, w) = x.dims4()?;
+    let (c_w, c_out, k, k_w) = weight.dims4()?;
+    if c_w != c || k != k_w {
+        return Ok(None);
+    }
+    let x = x.contiguous()?;
+    let weight = weight.contiguous()?;
+    let bias_values = bias.to_vec1::<f32>()?;
+    let (pixels, taps) = (h * w, k * k);
+    let (out_w, out_plane) = (w * k, h * w * taps);
+    let computed = with_cpu_slice(&x, |input| {
+        with_cpu_slice(&weight, |kernel| {
+            let mut out = vec![0f32; n * c_out * out_plane];
+            out.par_chunks_mut(c_out * out_plane)
+                .zip(input.par_chunks(c * pixels))
+                .for_each(|(o, frame)| {
+                    let rows = c_out * taps;
+                    let mut grid = vec![0f32; rows * pixels];
+                    // SAFETY: dst (rows x pixels) row-major; lhs (rows x c)
+                    // with element (r, ci) at ci*rows + r in the (c, c_out,
+                    // k, k) weight; rhs the frame's (c x pixels) planes.
+                    unsafe {
+                        gemm::gemm(
+                            rows,
+                            pixels,
+                            c,
+                            grid.as_mut_ptr(),
+                            1,
+                            pixels as isize,
+                            false,
+                            kernel.as_ptr(),
+                            rows as isize,
+                            1,
+                            frame.as_ptr(),
+                            1,
+                            pixels as isize,
+                            0.0,
+                            1.0,
+                            false,
+                            false,
+                            false,
+                            Parallelism::None,
+                        );
+                    }
+                    for (co, plane) in o.chunks_mut(out_plane).enumerate() {
+                        let b = bias_values[co];
+                        for ky in 0..k {
+                            for kx in 0..k {
+                                let src = &grid[(co * taps + ky * k + kx) * pixels..][..pixels];
+                                for y in 0..h {
+                                    let dst_row = (y * k + ky) * out_w + kx;
+                                    for x in 0..w {
+                                        plane[dst_row + x * k] = src[y * w + x] + b;
+                                    }
+                                }
+                            }
+                        }
+                    }
+                });
+            Ok(out)
+        })
+    })?;
+    match computed.flatten() {
+        Some(out) => Ok(Some(Tensor::from_vec(
+            out,
+            (n, c_out, h * k, w * k),
+            &Device::Cpu,
+        )?)),
+        None => Ok(None),
+    }
+}
+
+/// Bilinear resize of (N, C, H, W) with align_corners = true, planes in
+/// parallel (candle's CPU kernel is single-threaded scalar code).
+pub fn resize_bilinear_align_corners(
+    x: &Tensor,
+    out_h: usize,
+    out_w: usize,
+) -> Result<Option<Tensor>> {
+    let (n, c, h, w) = x.dims4()?;
+    let x = x.contiguous()?;
+    // Source coordinate of each output index: i * (in - 1) / (out - 1).
+    let taps = |out_len: usize, in_len: usize| -> Vec<(usize, usize, f32)> {
+        (0..out_len)
+            .map(|i| {
+                let src = if out_len > 1 {
+                    i as f64 * (in_len - 1) as f64 / (out_len - 1) as f64
+                } else {
+                    0.0
+                };
+                let lo = (src.floor() as usize).min(in_len - 1);
+                let hi = (lo + 1).min(in_len - 1);
+                (lo, hi, (src - lo as f64) as f32)
+            })
+            .collect()
+    };
+    let (rows, cols) = (taps(out_h, h), taps(out_w, w));
+    let computed = with_cpu_slice(&x, |input| {
+        let mut out = vec![0f32; n * c * out_h * out_w];
+        out.par_chunks_mut(out_h * out_w)
+            .zip(input.par_chunks(h * w))
+            .for_each(|(o, plane)| {
+                // Separable: every input row resized along x once, then each
+                // output row one blend of two such rows (vectorizes).
+                let mut wide = vec![0f32; h * out_w];
+                for (wide_row, row) in wide.chunks_mut(out_w).zip(plane.chunks(w)) {
+                    for (v, &(x0, x1, wx)) in wide_row.iter_mut().zip(&cols) {
+                        *v = row[x0] + (row[x1] - row[x0]) * wx;
+                    }
+                }
+                for (o_row, &(y0, y1, wy)) in o.chunks_mut(out_w).zip(&rows) {
+                    let top = &wide[y0 * out_w..(y0 + 1) * out_w];
+                    let bottom = &wide[y1 * out_w..(y1 + 1) * out_w];
+                    for ((v, t), b) in o_row.iter_mut().zip(top).zip(bottom) {
+                        *v = t + (b - t) * wy;
+                    }
+                }
+            });
+        Ok(out)
+    })?;
+    match computed {
+        Some(out) => Ok(Some(Tensor::from_vec(
+            out,
+            (n, c, out_h, out_w),
+            &Device::Cpu,
+        )?)),
+        None => Ok(None),
+    }
+}
