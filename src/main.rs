@@ -115,6 +115,11 @@ enum Command {
         /// Points below this confidence are left out of the point clouds.
         #[arg(long, default_value_t = 1.5)]
         confidence: f32,
+        /// Keep every camera's own pose estimate. By default, when the model is given the rig
+        /// calibration, the cameras of each timestep are placed from one fused rig pose, so they
+        /// keep their calibrated mounting.
+        #[arg(long)]
+        no_rigid_rig: bool,
         /// Also write the run report as JSON here.
         #[arg(long)]
         report: Option<PathBuf>,
@@ -300,6 +305,7 @@ fn run(cli: Cli) -> Result<()> {
             stride,
             frame_budget,
             confidence,
+            no_rigid_rig,
             report,
             rrd,
         } => {
@@ -338,6 +344,7 @@ fn run(cli: Cli) -> Result<()> {
                     frame_budget,
                 },
                 confidence_threshold: confidence,
+                rigid_rig: !no_rigid_rig,
                 ..Default::default()
             };
             let mut predictor: Box<dyn rig3r::pipeline::WindowPredictor> = if ground_truth_raymaps {

@@ -31,7 +31,7 @@ fn shipped_model_reproduces_its_model_card_on_one_held_out_log() {
         PredictorChoice::ModelDir(model_dir()),
     );
     let report = evaluate(&options, |_| {}).unwrap();
-    for key in ["none", "all"] {
+    for key in ["none", "all", "all-raw"] {
         let measured = report
             .pose_row(key)
             .and_then(|r| r.metrics.as_ref())

@@ -263,18 +263,41 @@ pub struct EvalReport {
     pub point_confidence_threshold: f32,
 }
 
-/// The metadata settings of the tables: label, method name, selection.
-fn settings() -> Vec<(&'static str, &'static str, MetadataSelection)> {
+/// One run of the pipeline per held-out log: which metadata the model gets
+/// and whether the cameras of a timestep are placed from one fused rig pose.
+struct Setting {
+    label: &'static str,
+    method: &'static str,
+    selection: MetadataSelection,
+    rigid_rig: bool,
+}
+
+/// The metadata settings of the tables. Every setting runs the pipeline as
+/// `process` does (rig fusion where the rig is given); "all-raw" is
+/// Calib with each camera's own pose, i.e. the model's poses as they are.
+fn settings() -> Vec<Setting> {
     let only = |f: &str| {
         f.parse::<MetadataSelection>()
             .unwrap_or(MetadataSelection::NONE)
     };
+    let setting = |label, method, selection, rigid_rig| Setting {
+        label,
+        method,
+        selection,
+        rigid_rig,
+    };
     vec![
-        ("none", "Rig3R Unstr", MetadataSelection::NONE),
-        ("all", "Rig3R Calib", MetadataSelection::ALL),
-        ("cam", "  cam only", only("cam")),
-        ("time", "  time only", only("time")),
-        ("rig", "  rig only", only("rig")),
+        setting("none", "Rig3R Unstr", MetadataSelection::NONE, true),
+        setting("all", "Rig3R Calib", MetadataSelection::ALL, true),
+        setting(
+            "all-raw",
+            "  Calib, per-camera poses",
+            MetadataSelection::ALL,
+            false,
+        ),
+        setting("cam", "  cam only", only("cam"), true),
+        setting("time", "  time only", only("time"), true),
+        setting("rig", "  rig only", only("rig"), true),
     ]
 }
 
@@ -668,7 +691,13 @@ pub fn evaluate(
         let (truth, info, log_notes) = GroundTruth::load(path)?;
         notes.extend(log_notes);
         let cameras = info.cameras.len();
-        for (label, method, selection) in settings() {
+        for Setting {
+            label,
+            method,
+            selection,
+            rigid_rig,
+        } in settings()
+        {
             let discovery_run = selection == MetadataSelection::NONE && role.discovery;
             if !role.pose && !discovery_run {
                 continue;
@@ -693,6 +722,7 @@ pub fn evaluate(
                 metadata: Some(selection),
                 window: options.window.clone(),
                 confidence_threshold: options.confidence_threshold,
+                rigid_rig,
                 ..Default::default()
             };
             let output = scratch_output(run_index);
@@ -763,7 +793,7 @@ pub fn evaluate(
     let mut pose = Vec::new();
     let mut points = Vec::new();
     let mut time = Vec::new();
-    for (label, method, _) in settings() {
+    for Setting { label, method, .. } in settings() {
         let Some((scores, logs, total_s, windows)) = by_setting.get(label) else {
             continue;
         };

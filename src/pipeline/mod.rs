@@ -8,6 +8,7 @@
 pub mod calibration;
 pub mod decode;
 pub mod predict;
+pub mod rigid;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -60,6 +61,9 @@ pub struct ProcessOptions {
     pub confidence_threshold: f32,
     /// Model name and config as recorded in the output.
     pub model_name: String,
+    /// With rig metadata in a metric window, place the calibrated cameras of
+    /// each timestep from one fused rig pose (`rigid::fuse_rig_timesteps`).
+    pub rigid_rig: bool,
 }
 
 impl Default for ProcessOptions {
@@ -70,6 +74,7 @@ impl Default for ProcessOptions {
             sync: SyncConfig::default(),
             confidence_threshold: 1.5,
             model_name: String::new(),
+            rigid_rig: true,
         }
     }
 }
@@ -120,6 +125,9 @@ pub struct ProcessReport {
     pub windows: usize,
     pub frames_in_log: u64,
     pub frames_posed: u64,
+    /// Frame poses placed from their timestep's fused rig pose (rig metadata, metric window;
+    /// counted once per window, so frames of overlapping windows count more than once).
+    pub rig_fused_frames: u64,
     /// Whether poses and points are in metres (from the rig calibration) or up to scale.
     pub metric: bool,
     pub scale_note: String,
@@ -271,6 +279,8 @@ pub fn process_with_sink(
         assumed_intrinsics: 0,
         // Without rig metadata the rig is discovered from the predicted rig raymaps.
         discovery: (!metadata.rig).then(|| RigDiscovery::new(DiscoveryConfig::default())),
+        rigid_rig: options.rigid_rig,
+        rig_fused_frames: 0,
     };
     let mut frame_errors = 0u64;
     let mut frames = reader.frames()?;
@@ -360,6 +370,7 @@ pub fn process_with_sink(
         windows: state.windows,
         frames_in_log: info.cameras.iter().map(|c| c.frame_count).sum(),
         frames_posed: state.frames_posed,
+        rig_fused_frames: state.rig_fused_frames,
         metric,
         scale_note,
         alignment: state.alignment,
@@ -433,6 +444,10 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
         ),
         ("windows".to_string(), report.windows.to_string()),
         ("frames_posed".to_string(), report.frames_posed.to_string()),
+        (
+            "rig_fused_frames".to_string(),
+            report.rig_fused_frames.to_string(),
+        ),
         ("metric".to_string(), report.metric.to_string()),
         ("scale_note".to_string(), report.scale_note.clone()),
         ("sync".to_string(), report.sync.join("; ")),
@@ -459,6 +474,9 @@ struct RunState {
     failures: usize,
     assumed_intrinsics: usize,
     discovery: Option<RigDiscovery>,
+    rigid_rig: bool,
+    /// Frames placed from a fused rig pose.
+    rig_fused_frames: u64,
 }
 
 impl RunState {
@@ -481,7 +499,10 @@ impl RunState {
         times.model_s += model_s;
 
         let clock = Instant::now();
-        let cameras = decode_window(window, &predictions, rig)?;
+        let mut cameras = decode_window(window, &predictions, rig)?;
+        if self.rigid_rig {
+            self.rig_fused_frames += rigid::fuse_rig_timesteps(&mut cameras, window) as u64;
+        }
         times.decode_s += clock.elapsed().as_secs_f64();
         self.assumed_intrinsics += cameras.assumed_intrinsics;
         for failure in &cameras.failures {

@@ -1,0 +1,373 @@
+//! Rig-rigid poses: when the model was given the rig calibration, the
+//! cameras of one timestep are one rigid body, so their K pose estimates are
+//! K estimates of one rig pose. Each frame's estimate of the rig pose
+//! (`ref_from_cam * cam_from_rig`) is fused (chordal mean of rotations,
+//! median of centres, trigger skew taken out) and every calibrated camera is placed from the fused
+//! rig pose. Same-timestep camera pairs then keep the calibrated baselines,
+//! and the ego motion is averaged over every camera that saw it. Points
+//! stay where the model put them in the window's frame.
+
+use std::collections::BTreeMap;
+
+use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
+
+use crate::geometry::chordal_mean;
+use crate::rig::RigWindow;
+
+use super::decode::{DecodedFrame, WindowCameras};
+
+/// Places the calibrated cameras of each timestep from their fused rig pose.
+/// Only frames whose rig raymap the model was given and whose metric
+/// mounting is known take part, and only in a metric window (the mounting
+/// is in metres). Returns how many frames were re-placed.
+pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow) -> usize {
+    if !cameras.metric {
+        return 0;
+    }
+    let mounting: BTreeMap<(usize, usize), Isometry3<f64>> = window
+        .frames
+        .iter()
+        .filter(|f| f.metadata.rig_raymap.is_some())
+        .filter_map(|f| Some(((f.timestep, f.camera), f.ref_from_cam_rig?)))
+        .collect();
+    place_from_rig(&mut cameras.frames, &mounting)
+}
+
+/// `fuse_rig_timesteps` on decoded frames, with each taking part frame's
+/// metric rig_from_cam keyed by (timestep, camera).
+///
+/// Cameras of one timestep fire up to tens of ms apart (trigger skew), and
+/// the rig moves ~0.3 m in 30 ms at 10 m/s, so each timestep's rig is
+/// modelled as moving at a velocity estimated from the neighbouring
+/// timesteps' fused poses: camera i is placed from the rig at its own time
+/// t_i, position `P + v (t_i - mean t)` and rotation `R exp(w (t_i - mean t))`
+/// (a 20 deg/s turn is 0.5 deg in 25 ms).
+fn place_from_rig(
+    frames: &mut [DecodedFrame],
+    mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
+) -> usize {
+    // Per timestep: (frame index, rig_from_cam) of the frames that take part.
+    let mut timesteps: BTreeMap<usize, Vec<(usize, Isometry3<f64>)>> = BTreeMap::new();
+    for (index, frame) in frames.iter().enumerate() {
+        if let Some(rig_from_cam) = mounting.get(&(frame.timestep, frame.camera)) {
+            timesteps
+                .entry(frame.timestep)
+                .or_default()
+                .push((index, *rig_from_cam));
+        }
+    }
+    // Each camera's estimate of the rig pose, at the camera's time.
+    let seconds = |index: usize| frames[index].timestamp_ns as f64 * 1e-9;
+    let mut groups: Vec<RigTimestep> = Vec::new();
+    for members in timesteps.values() {
+        if members.len() < 2 {
+            continue;
+        }
+        let estimates: Vec<(f64, Isometry3<f64>)> = members
+            .iter()
+            .map(|(index, rig_from_cam)| {
+                (
+                    seconds(*index),
+                    frames[*index].ref_from_cam * rig_from_cam.inverse(),
+                )
+            })
+            .collect();
+        let rotations: Vec<UnitQuaternion<f64>> =
+            estimates.iter().map(|(_, e)| e.rotation).collect();
+        let Ok(rotation) = chordal_mean(&rotations, None) else {
+            continue;
+        };
+        let time = estimates.iter().map(|(t, _)| t).sum::<f64>() / estimates.len() as f64;
+        let positions: Vec<Vector3<f64>> = estimates
+            .iter()
+            .map(|(_, e)| e.translation.vector)
+            .collect();
+        let Some(position) = median_vector(&positions) else {
+            continue;
+        };
+        groups.push(RigTimestep {
+            members: members.clone(),
+            estimates,
+            rotation,
+            time,
+            position,
+            velocity: Vector3::zeros(),
+            omega: Vector3::zeros(),
+        });
+    }
+    // Linear and angular velocity from the first fusion, by the derivative
+    // of the quadratic through three neighbouring timesteps (centred inside,
+    // one-sided at the ends; linear with two); then each timestep is fused
+    // again with every estimate moved to the timestep's mean time.
+    let velocities: Vec<(Vector3<f64>, Vector3<f64>)> = (0..groups.len())
+        .map(|k| rig_velocity(&groups, k))
+        .collect();
+    let mut placed = 0;
+    for (group, (velocity, omega)) in groups.iter_mut().zip(velocities) {
+        group.velocity = velocity;
+        group.omega = omega;
+        let turn = |dt: f64| UnitQuaternion::from_scaled_axis(omega * dt);
+        let rotations: Vec<UnitQuaternion<f64>> = group
+            .estimates
+            .iter()
+            .map(|(t, e)| e.rotation * turn(group.time - t))
+            .collect();
+        if let Ok(rotation) = chordal_mean(&rotations, None) {
+            group.rotation = rotation;
+        }
+        let at_mean_time: Vec<Vector3<f64>> = group
+            .estimates
+            .iter()
+            .map(|(t, e)| e.translation.vector - velocity * (t - group.time))
+            .collect();
+        if let Some(position) = median_vector(&at_mean_time) {
+            group.position = position;
+        }
+        for ((index, rig_from_cam), (t, _)) in group.members.iter().zip(&group.estimates) {
+            let dt = t - group.time;
+            let ref_from_rig = Isometry3::from_parts(
+                Translation3::from(group.position + group.velocity * dt),
+                group.rotation * turn(dt),
+            );
+            let frame = &mut frames[*index];
+            let ref_from_cam = ref_from_rig * rig_from_cam;
+            // The pointmap is predicted in the window's frame, not from the
+            // pose: keep each point where the model put it.
+            let new_from_old = ref_from_cam.inverse() * frame.ref_from_cam;
+            for p in &mut frame.points_cam {
+                let moved = new_from_old * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+                *p = [moved.x as f32, moved.y as f32, moved.z as f32];
+            }
+            frame.ref_from_cam = ref_from_cam;
+            placed += 1;
+        }
+    }
+    placed
+}
+
+/// (velocity, body-frame angular velocity) of timestep `k` of the first
+/// fusion. Rotations are differentiated in the tangent space at `k`:
+/// `R_j = R_k exp(phi_j)`, so `R(t) ~ R_k exp(omega (t - t_k))`.
+fn rig_velocity(groups: &[RigTimestep], k: usize) -> (Vector3<f64>, Vector3<f64>) {
+    let n = groups.len();
+    let stencil: Vec<usize> = match n {
+        0 | 1 => return (Vector3::zeros(), Vector3::zeros()),
+        2 => vec![0, 1],
+        _ => {
+            let first = k.saturating_sub(1).min(n - 3);
+            vec![first, first + 1, first + 2]
+        }
+    };
+    let times: Vec<f64> = stencil.iter().map(|&j| groups[j].time).collect();
+    let Some(weights) = derivative_weights(&times, groups[k].time) else {
+        return (Vector3::zeros(), Vector3::zeros());
+    };
+    let mut velocity = Vector3::zeros();
+    let mut omega = Vector3::zeros();
+    let at_k = groups[k].rotation.inverse();
+    for (&j, w) in stencil.iter().zip(weights) {
+        velocity += groups[j].position * w;
+        omega += (at_k * groups[j].rotation).scaled_axis() * w;
+    }
+    (velocity, omega)
+}
+
+/// Weights of the derivative at `at` of the polynomial through samples at
+/// `times` (2 or 3 of them, distinct); None when two times coincide.
+fn derivative_weights(times: &[f64], at: f64) -> Option<Vec<f64>> {
+    let distinct = |a: f64, b: f64| (a - b).abs() > 1e-12;
+    match times {
+        [t0, t1] if distinct(*t0, *t1) => Some(vec![-1.0 / (t1 - t0), 1.0 / (t1 - t0)]),
+        [t0, t1, t2] if distinct(*t0, *t1) && distinct(*t0, *t2) && distinct(*t1, *t2) => {
+            Some(vec![
+                (2.0 * at - t1 - t2) / ((t0 - t1) * (t0 - t2)),
+                (2.0 * at - t0 - t2) / ((t1 - t0) * (t1 - t2)),
+                (2.0 * at - t0 - t1) / ((t2 - t0) * (t2 - t1)),
+            ])
+        }
+        _ => None,
+    }
+}
+
+/// One timestep's fused rig: members (frame index, rig_from_cam), their
+/// (time s, ref_from_rig) estimates, and the rig's rotation, mean time,
+/// position at that time, velocity and body-frame angular velocity.
+struct RigTimestep {
+    members: Vec<(usize, Isometry3<f64>)>,
+    estimates: Vec<(f64, Isometry3<f64>)>,
+    rotation: UnitQuaternion<f64>,
+    time: f64,
+    position: Vector3<f64>,
+    velocity: Vector3<f64>,
+    omega: Vector3<f64>,
+}
+
+/// Per-axis median (robust to one camera that is far off); None when an
+/// axis has no finite value.
+fn median_vector(values: &[Vector3<f64>]) -> Option<Vector3<f64>> {
+    let median = |axis: usize| -> Option<f64> {
+        let mut axis_values: Vec<f64> = values
+            .iter()
+            .map(|v| v[axis])
+            .filter(|v| v.is_finite())
+            .collect();
+        if axis_values.is_empty() {
+            return None;
+        }
+        axis_values.sort_by(|a, b| a.total_cmp(b));
+        let mid = axis_values.len() / 2;
+        Some(if axis_values.len().is_multiple_of(2) {
+            (axis_values[mid - 1] + axis_values[mid]) / 2.0
+        } else {
+            axis_values[mid]
+        })
+    };
+    Some(Vector3::new(median(0)?, median(1)?, median(2)?))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Intrinsics;
+
+    fn frame(timestep: usize, camera: usize, ref_from_cam: Isometry3<f64>) -> DecodedFrame {
+        DecodedFrame {
+            camera,
+            timestep,
+            timestamp_ns: timestep as u64,
+            ref_from_cam,
+            intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
+            rig_from_cam: None,
+            rig_intrinsics: None,
+            points_cam: Vec::new(),
+            colors: Vec::new(),
+            confidence: Vec::new(),
+        }
+    }
+
+    fn pose(x: f64, y: f64, z: f64, roll: f64, pitch: f64, yaw: f64) -> Isometry3<f64> {
+        Isometry3::from_parts(
+            Translation3::new(x, y, z),
+            UnitQuaternion::from_euler_angles(roll, pitch, yaw),
+        )
+    }
+
+    #[test]
+    fn cameras_of_a_timestep_keep_the_calibrated_mounting_and_average_the_rig_pose() {
+        let rig_from_cam = [
+            Isometry3::identity(),
+            pose(0.5, 1.2, 0.1, 0.0, 0.3, 1.5),
+            pose(-0.4, -1.1, 0.0, 0.1, -0.2, -1.6),
+            pose(-2.0, 0.1, 0.2, 0.0, 0.0, 3.1),
+        ];
+        let ref_from_rig = [Isometry3::identity(), pose(0.0, 0.0, 5.0, 0.0, 0.05, 0.0)];
+        // Each camera's estimate is off by its own small error; the errors
+        // of one timestep cancel in pairs.
+        let noise = |camera: usize| {
+            let sign = if camera.is_multiple_of(2) { 1.0 } else { -1.0 };
+            pose(
+                0.05 * sign,
+                -0.03 * sign,
+                0.04 * sign,
+                0.0,
+                0.01 * sign,
+                0.0,
+            )
+        };
+        let mut frames = Vec::new();
+        let mut mounting = BTreeMap::new();
+        for (t, rig) in ref_from_rig.iter().enumerate() {
+            for (c, mount) in rig_from_cam.iter().enumerate() {
+                frames.push(frame(t, c, rig * noise(c) * mount));
+                mounting.insert((t, c), *mount);
+            }
+        }
+        let point_in_window = frames[1].ref_from_cam * Point3::new(1.0, 2.0, 10.0);
+        frames[1].points_cam = vec![[1.0, 2.0, 10.0]];
+        // A camera without mounting keeps its own estimate.
+        let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
+        frames.push(frame(0, 7, loner));
+        assert_eq!(place_from_rig(&mut frames, &mounting), 8);
+        assert_eq!(frames[8].ref_from_cam, loner);
+        for f in &frames[..8] {
+            let expected = ref_from_rig[f.timestep] * rig_from_cam[f.camera];
+            let error = expected.inverse() * f.ref_from_cam;
+            // The pair-cancelling translation errors vanish; the rotation
+            // error (a small pitch, +-) averages to the chordal mean.
+            assert!(error.translation.vector.norm() < 0.02, "{error}");
+            assert!(error.rotation.angle() < 1e-3, "{}", error.rotation.angle());
+        }
+        let p = frames[1].points_cam[0];
+        let moved = frames[1].ref_from_cam * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        assert!(
+            (moved - point_in_window).norm() < 1e-5,
+            "points stay in the window frame"
+        );
+        // Same-timestep relative poses are the calibration's exactly.
+        let relative = frames[0].ref_from_cam.inverse() * frames[1].ref_from_cam;
+        let calibrated = rig_from_cam[0].inverse() * rig_from_cam[1];
+        assert!((relative.translation.vector - calibrated.translation.vector).norm() < 1e-12);
+        assert!(relative.rotation.angle_to(&calibrated.rotation) < 1e-12);
+    }
+
+    #[test]
+    fn trigger_skew_is_taken_out_with_the_rigs_velocity() {
+        // The rig drives along +x at 10 m/s turning at 23 deg/s; cameras
+        // fire 0-40 ms after the timestep. Exact per-camera poses stay exact.
+        let rig_from_cam = [
+            Isometry3::identity(),
+            pose(0.5, 1.2, 0.1, 0.0, 0.3, 1.5),
+            pose(-0.4, -1.1, 0.0, 0.1, -0.2, -1.6),
+        ];
+        let rig_at = |t: f64| pose(10.0 * t, 0.0, 0.0, 0.0, 0.0, 0.4 * t);
+        let mut frames = Vec::new();
+        let mut mounting = BTreeMap::new();
+        for timestep in 0..4 {
+            for (camera, mount) in rig_from_cam.iter().enumerate() {
+                let t = timestep as f64 * 0.5 + camera as f64 * 0.02;
+                let mut f = frame(timestep, camera, rig_at(t) * mount);
+                f.timestamp_ns = (t * 1e9).round() as u64;
+                frames.push(f);
+                mounting.insert((timestep, camera), *mount);
+            }
+        }
+        let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
+        assert_eq!(place_from_rig(&mut frames, &mounting), 12);
+        for (f, expected) in frames.iter().zip(&truth) {
+            let error = expected.inverse() * f.ref_from_cam;
+            assert!(error.translation.vector.norm() < 1e-6, "{error}");
+            assert!(error.rotation.angle() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn derivative_weights_are_exact_on_quadratics() {
+        let f = |t: f64| 3.0 * t * t - 2.0 * t + 1.0;
+        let df = |t: f64| 6.0 * t - 2.0;
+        for (times, at) in [
+            (vec![0.0, 0.5, 1.0], 0.0),
+            (vec![0.0, 0.5, 1.0], 0.5),
+            (vec![0.0, 0.4, 1.1], 1.1),
+        ] {
+            let w = derivative_weights(&times, at).expect("distinct times");
+            let estimate: f64 = times.iter().zip(&w).map(|(t, w)| f(*t) * w).sum();
+            assert!(
+                (estimate - df(at)).abs() < 1e-9,
+                "{times:?} at {at}: {estimate}"
+            );
+        }
+        assert!(derivative_weights(&[1.0, 1.0], 1.0).is_none());
+    }
+
+    #[test]
+    fn a_timestep_with_one_calibrated_camera_is_left_alone() {
+        let own = pose(1.0, 2.0, 3.0, 0.1, 0.2, 0.3);
+        let mut frames = vec![frame(0, 0, own), frame(1, 0, own)];
+        let mounting = BTreeMap::from([
+            ((0, 0), Isometry3::identity()),
+            ((1, 0), Isometry3::identity()),
+        ]);
+        assert_eq!(place_from_rig(&mut frames, &mounting), 0);
+        assert_eq!(frames[0].ref_from_cam, own);
+    }
+}
