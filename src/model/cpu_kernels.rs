@@ -37,8 +37,9 @@ fn fast_exp(x: f32) -> f32 {
     p * scale
 }
 
+/// `row = exp(row - max row)`; returns the sum (softmax before the division).
 #[inline(always)]
-fn softmax_row_body(row: &mut [f32]) {
+fn exp_row_body(row: &mut [f32]) -> f32 {
     // Max with 16 independent lanes so the loop vectorizes.
     let mut lanes = [f32::NEG_INFINITY; 16];
     let mut chunks = row.chunks_exact_mut(16);
@@ -67,7 +68,12 @@ fn softmax_row_body(row: &mut [f32]) {
         *v = fast_exp(*v - max);
         sum += *v;
     }
-    let inv = 1.0 / sum;
+    sum
+}
+
+#[inline(always)]
+fn softmax_row_body(row: &mut [f32]) {
+    let inv = 1.0 / exp_row_body(row);
     for v in row.iter_mut() {
         *v *= inv;
     }
@@ -87,15 +93,18 @@ fn gelu_body(input: &[f32], out: &mut [f32]) {
 /// Instantiates `body` for AVX-512 and AVX2 and picks one at run time.
 macro_rules! dispatch {
     ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
-        fn $name($($arg: $ty),*) {
+        dispatch!($name, $body, ($($arg: $ty),*) -> ());
+    };
+    ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*) -> $ret:ty) => {
+        fn $name($($arg: $ty),*) -> $ret {
             #[cfg(target_arch = "x86_64")]
             {
                 #[target_feature(enable = "avx512f,avx2,fma")]
-                unsafe fn avx512($($arg: $ty),*) {
+                unsafe fn avx512($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
                 #[target_feature(enable = "avx2,fma")]
-                unsafe fn avx2($($arg: $ty),*) {
+                unsafe fn avx2($($arg: $ty),*) -> $ret {
                     $body($($arg),*)
                 }
                 if is_x86_feature_detected!("avx512f") {
@@ -113,6 +122,7 @@ macro_rules! dispatch {
 }
 
 dispatch!(softmax_row, softmax_row_body, (row: &mut [f32]));
+dispatch!(exp_row, exp_row_body, (row: &mut [f32]) -> f32);
 dispatch!(gelu_slice, gelu_body, (input: &[f32], out: &mut [f32]));
 
 /// Contiguous f32 values of a CPU storage, or an error.
@@ -221,8 +231,8 @@ pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> 
     let scale = 1.0 / (head_dim as f32).sqrt();
     let row = three_dim as isize;
     (0..batch * heads * blocks).into_par_iter().for_each_init(
-        || vec![0f32; block * tokens],
-        |scores, task| {
+        || (vec![0f32; block * tokens], vec![0f32; block]),
+        |(scores, sums), task| {
             let (bh, qb) = (task / blocks, task % blocks);
             let (b, h) = (bh / heads, bh % heads);
             let t0 = qb * block;
@@ -263,8 +273,13 @@ pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> 
                     false,
                     gemm::Parallelism::None,
                 );
-                for score_row in scores[..rows * tokens].chunks_mut(tokens) {
-                    softmax_row(score_row);
+                // Unnormalized: the division by each row's sum is applied to
+                // the (rows x head_dim) output instead of the (rows x T) scores.
+                for (score_row, sum) in scores[..rows * tokens]
+                    .chunks_mut(tokens)
+                    .zip(sums.iter_mut())
+                {
+                    *sum = exp_row(score_row);
                 }
                 // out_block = P V: (rows x T) (T x head_dim)
                 let dst = out_ptr.0.add((b * tokens + t0) * dim + h * head_dim);
@@ -289,6 +304,11 @@ pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> 
                     false,
                     gemm::Parallelism::None,
                 );
+                for (r, sum) in sums[..rows].iter().enumerate() {
+                    let out_row = std::slice::from_raw_parts_mut(dst.add(r * dim), head_dim);
+                    let inv = 1.0 / sum;
+                    out_row.iter_mut().for_each(|v| *v *= inv);
+                }
             }
         },
     );
