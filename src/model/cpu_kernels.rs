@@ -212,6 +212,26 @@ const QUERY_BLOCK: usize = 128;
 /// place, and one gemm into the output, so the (heads, T, T) score tensor is
 /// never materialized. `None` where the CPU kernel does not apply.
 pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> {
+    attention_from_qkv_with(qkv, heads, AttentionPath::Auto)
+}
+
+/// Which attention kernel runs: the AVX-512 one (`flash_attention`) where it
+/// handles the head size and pays at the token count, or either one always
+/// (tests compare the two).
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum AttentionPath {
+    Auto,
+    #[cfg_attr(not(test), allow(dead_code))]
+    Gemm,
+    #[cfg_attr(not(test), allow(dead_code))]
+    Fused,
+}
+
+fn attention_from_qkv_with(
+    qkv: &Tensor,
+    heads: usize,
+    path: AttentionPath,
+) -> Result<Option<Tensor>> {
     if !applies(qkv) {
         return Ok(None);
     }
@@ -225,6 +245,25 @@ pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> 
     };
     let input = contiguous_f32(cpu, layout, "rig3r-attention")?;
     let mut out = vec![0f32; batch * tokens * dim];
+    #[cfg(target_arch = "x86_64")]
+    {
+        let fused = match path {
+            AttentionPath::Auto => super::flash_attention::pays(tokens),
+            AttentionPath::Gemm => false,
+            AttentionPath::Fused => true,
+        };
+        if fused && super::flash_attention::handles(head_dim) {
+            super::flash_attention::attention(input, batch, tokens, heads, head_dim, &mut out);
+            drop(storage);
+            return Ok(Some(Tensor::from_vec(
+                out,
+                (batch, tokens, dim),
+                qkv.device(),
+            )?));
+        }
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = path;
     let out_ptr = OutPtr(out.as_mut_ptr());
     let block = QUERY_BLOCK.min(tokens);
     let blocks = tokens.div_ceil(block);
@@ -567,6 +606,41 @@ mod tests {
             assert!(
                 ((got - want) / want).abs() < 1e-6,
                 "exp({x}): {got} vs {want}"
+            );
+        }
+    }
+
+    #[test]
+    fn fused_attention_matches_the_gemm_path() {
+        // (batch, tokens, heads, head_dim): key and query tails, one token,
+        // every head size the AVX-512 kernel takes, and one it does not.
+        for (batch, tokens, heads, head_dim) in [
+            (2, 64, 4, 32),
+            (1, 100, 2, 16),
+            (1, 7, 1, 64),
+            (1, 131, 3, 48),
+            (3, 1, 2, 32),
+            (1, 20, 2, 24),
+        ] {
+            let len = batch * tokens * 3 * heads * head_dim;
+            // Large-range scores so the online softmax's max changes often.
+            let values: Vec<f32> = (0..len)
+                .map(|i| ((i * 7919 + 13) % 211) as f32 / 35.0 - 3.0)
+                .collect();
+            let qkv = Tensor::from_vec(values, (batch, tokens, 3 * heads * head_dim), &Device::Cpu)
+                .expect("qkv");
+            let fused = attention_from_qkv_with(&qkv, heads, AttentionPath::Fused)
+                .expect("fused")
+                .expect("cpu");
+            let gemm = attention_from_qkv_with(&qkv, heads, AttentionPath::Gemm)
+                .expect("gemm")
+                .expect("cpu");
+            let diff = (fused - gemm)
+                .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+                .expect("diff");
+            assert!(
+                diff < 5e-5, // O(1) outputs summed in f32 in different orders
+                "({batch}, {tokens}, {heads}, {head_dim}): {diff}"
             );
         }
     }

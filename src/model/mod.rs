@@ -15,6 +15,8 @@ mod cpu_conv;
 mod cpu_kernels;
 mod decoder;
 mod encoder;
+#[cfg(target_arch = "x86_64")]
+mod flash_attention;
 mod flops;
 mod heads;
 mod init;
