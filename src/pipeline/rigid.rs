@@ -2,8 +2,8 @@
 //! cameras of one timestep are one rigid body, so their K pose estimates are
 //! K estimates of one rig pose. Each frame's estimate of the rig pose
 //! (`ref_from_cam * cam_from_rig`) is fused (chordal mean of rotations,
-//! median of centres, trigger skew taken out) and every calibrated camera is placed from the fused
-//! rig pose. Same-timestep camera pairs then keep the calibrated baselines,
+//! median of centres, trigger skew taken out) and every calibrated camera
+//! is placed from the fused rig pose. Same-timestep camera pairs then keep the calibrated baselines,
 //! and the ego motion is averaged over every camera that saw it. Points
 //! stay where the model put them in the window's frame.
 
@@ -56,8 +56,10 @@ fn place_from_rig(
                 .push((index, *rig_from_cam));
         }
     }
-    // Each camera's estimate of the rig pose, at the camera's time.
-    let seconds = |index: usize| frames[index].timestamp_ns as f64 * 1e-9;
+    // Each camera's estimate of the rig pose, at the camera's time (seconds
+    // from the window's first frame: absolute ns do not fit an f64 exactly).
+    let first_ns = frames.iter().map(|f| f.timestamp_ns).min().unwrap_or(0);
+    let seconds = |index: usize| (frames[index].timestamp_ns - first_ns) as f64 * 1e-9;
     let mut groups: Vec<RigTimestep> = Vec::new();
     for members in timesteps.values() {
         if members.len() < 2 {
