@@ -491,8 +491,25 @@ pub fn linear(
 #[inline(always)]
 fn layer_norm_row_body(row: &[f32], weight: &[f32], bias: &[f32], eps: f32, out: &mut [f32]) {
     let n = row.len() as f32;
-    let mean = row.iter().sum::<f32>() / n;
-    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    // Sums in 16 independent lanes: a single f32 accumulator is a chain of
+    // dependent adds that does not vectorize (it was ~4% of a forward).
+    let mut lanes = [0f32; 16];
+    let mut chunks = row.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(chunk) {
+            *l += v;
+        }
+    }
+    let mean = (lanes.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>()) / n;
+    let mut lanes = [0f32; 16];
+    let mut chunks = row.chunks_exact(16);
+    for chunk in &mut chunks {
+        for (l, &v) in lanes.iter_mut().zip(chunk) {
+            *l += (v - mean) * (v - mean);
+        }
+    }
+    let tail: f32 = chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum();
+    let var = (lanes.iter().sum::<f32>() + tail) / n;
     let inv_std = 1.0 / (var + eps).sqrt();
     for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
         *o = (v - mean) * inv_std * w + b;
