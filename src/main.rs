@@ -160,26 +160,30 @@ enum Command {
     Bench(BenchCommand),
     /// Train Rig3R on synthetic rig windows rendered on the fly (paper §3.4 losses).
     #[command(
-        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv, OUT/loss.png and OUT/model/\n(config.json + model.safetensors, for `rig3r process --model`). Scene seeds 1000.. are\ntrained on; 0..100 are held out for evaluation."
+        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/ft --resume models/default/checkpoint --train-config ft.json --steps 8000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv, OUT/loss.png and OUT/model/\n(config.json + model.safetensors, for `rig3r process --model`). Scene seeds 1000.. are\ntrained on; 0..100 are held out for evaluation."
     )]
     Train {
         /// Run directory.
         #[arg(long)]
         out: PathBuf,
-        /// Continue from a checkpoint directory or a run directory's newest checkpoint (its
-        /// configs are used; --steps still sets the total).
+        /// Continue from a checkpoint directory or a run directory's newest checkpoint, exactly
+        /// as the run would have gone on (--steps still sets the total). With --train-config or
+        /// any flag below that changes the training config, a fine-tune: weights, optimizer
+        /// state, step and RNG continue, samples follow the changed config.
         #[arg(long)]
         resume: Option<PathBuf>,
         /// Total optimizer steps.
         #[arg(long)]
         steps: Option<u64>,
-        #[arg(long, default_value_t = 8)]
-        frames_per_sample: usize,
-        /// Peak learning rate.
-        #[arg(long, default_value_t = 3e-4)]
-        lr: f64,
-        #[arg(long, default_value_t = 0)]
-        seed: u64,
+        /// Frames per training sample [default: 8].
+        #[arg(long)]
+        frames_per_sample: Option<usize>,
+        /// Peak learning rate [default: 3e-4].
+        #[arg(long)]
+        lr: Option<f64>,
+        /// Seed of samples and init [default: 0].
+        #[arg(long)]
+        seed: Option<u64>,
         /// Model preset (small, large) or a model config.json.
         #[arg(long, default_value = "small")]
         config: String,

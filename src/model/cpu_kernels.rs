@@ -508,7 +508,11 @@ fn layer_norm_row_body(row: &[f32], weight: &[f32], bias: &[f32], eps: f32, out:
             *l += (v - mean) * (v - mean);
         }
     }
-    let tail: f32 = chunks.remainder().iter().map(|v| (v - mean) * (v - mean)).sum();
+    let tail: f32 = chunks
+        .remainder()
+        .iter()
+        .map(|v| (v - mean) * (v - mean))
+        .sum();
     let var = (lanes.iter().sum::<f32>() + tail) / n;
     let inv_std = 1.0 / (var + eps).sqrt();
     for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(weight).zip(bias) {

@@ -37,6 +37,9 @@ pub struct TrainOptions {
     /// Replaces the total step count (fresh runs: `config.steps`).
     pub steps: Option<u64>,
     pub config: TrainConfig,
+    /// With `resume`: replaces the checkpoint's training config (a
+    /// fine-tune; None continues the original run exactly).
+    pub resume_config: Option<TrainConfig>,
     pub model: ModelConfig,
 }
 
@@ -136,9 +139,27 @@ pub fn run_training(
         Some(path) => {
             let checkpoint = resolve_checkpoint(path)?;
             let state = read_checkpoint_state(&checkpoint)?;
-            let source = sample_source(&state.train_config, &state.model_config)?;
-            tracing::info!("resuming {} at step {}", checkpoint.display(), state.step);
-            Trainer::resume(&checkpoint, source, options.steps, &device)?
+            let train_config = options
+                .resume_config
+                .clone()
+                .unwrap_or_else(|| state.train_config.clone());
+            let source = sample_source(&train_config, &state.model_config)?;
+            if options.resume_config.is_some() {
+                tracing::info!(
+                    "fine-tuning from {} at step {} with a changed training config",
+                    checkpoint.display(),
+                    state.step
+                );
+            } else {
+                tracing::info!("resuming {} at step {}", checkpoint.display(), state.step);
+            }
+            Trainer::resume(
+                &checkpoint,
+                source,
+                options.steps,
+                options.resume_config.clone(),
+                &device,
+            )?
         }
         None => {
             let mut config = options.config.clone();
@@ -258,9 +279,11 @@ pub struct TrainFlags {
     pub out: PathBuf,
     pub resume: Option<PathBuf>,
     pub steps: Option<u64>,
-    pub frames_per_sample: usize,
-    pub lr: f64,
-    pub seed: u64,
+    /// These three, the logs and `train_config` replace the fields they set
+    /// (of the file, else of the checkpoint when resuming, else the defaults).
+    pub frames_per_sample: Option<usize>,
+    pub lr: Option<f64>,
+    pub seed: Option<u64>,
     /// Preset name (`small`, `large`) or a path to a model config.json.
     pub model: String,
     /// A TrainConfig JSON file; the flags override its fields.
@@ -273,17 +296,32 @@ pub struct TrainFlags {
 
 impl TrainFlags {
     pub fn options(&self) -> Result<TrainOptions, TrainError> {
-        let mut config = match &self.train_config {
-            Some(path) => {
+        let changes_config = self.train_config.is_some()
+            || self.frames_per_sample.is_some()
+            || self.lr.is_some()
+            || self.seed.is_some()
+            || !self.logs.is_empty()
+            || self.log_fraction.is_some();
+        let mut config = match (&self.train_config, &self.resume) {
+            (Some(path), _) => {
                 let text = std::fs::read_to_string(path).map_err(|e| io_error(path, e))?;
                 TrainConfig::from_json(&text)
                     .map_err(|e| TrainError::Config(format!("{}: {e}", path.display())))?
             }
-            None => TrainConfig::default(),
+            (None, Some(resume)) => {
+                read_checkpoint_state(&resolve_checkpoint(resume)?)?.train_config
+            }
+            (None, None) => TrainConfig::default(),
         };
-        config.frames_per_sample = self.frames_per_sample;
-        config.optimizer.lr = self.lr;
-        config.seed = self.seed;
+        if let Some(frames) = self.frames_per_sample {
+            config.frames_per_sample = frames;
+        }
+        if let Some(lr) = self.lr {
+            config.optimizer.lr = lr;
+        }
+        if let Some(seed) = self.seed {
+            config.seed = seed;
+        }
         if !self.logs.is_empty() {
             config.logs.paths = self.logs.clone();
             config.logs.fraction = self.log_fraction.unwrap_or(0.5);
@@ -310,6 +348,7 @@ impl TrainFlags {
             out: self.out.clone(),
             resume: self.resume.clone(),
             steps: self.steps,
+            resume_config: (self.resume.is_some() && changes_config).then(|| config.clone()),
             config,
             model,
         })

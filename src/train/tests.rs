@@ -152,8 +152,14 @@ fn checkpoint_resume_continues_bit_identically() {
     first_half.save_checkpoint(&checkpoint).expect("save");
     drop(first_half);
 
-    let mut resumed = Trainer::resume(&checkpoint, Arc::new(source(&config)), None, &Device::Cpu)
-        .expect("resume");
+    let mut resumed = Trainer::resume(
+        &checkpoint,
+        Arc::new(source(&config)),
+        None,
+        None,
+        &Device::Cpu,
+    )
+    .expect("resume");
     assert_eq!(resumed.step(), 2);
     for record in &records[2..] {
         let again = resumed.step_once().expect("step");
@@ -426,6 +432,7 @@ fn run_writes_outputs_and_resumes_the_csv() {
         resume: None,
         steps: Some(3),
         config,
+        resume_config: None,
         model: tiny(),
     };
     let mut seen = 0;
@@ -523,4 +530,60 @@ fn bench_small_step() {
             "sample {t_sample:.3} s, forward+loss {t_forward:.3} s, backward {t_backward:.3} s, full step {t_step:.3} s"
         );
     }
+}
+
+#[test]
+fn resume_with_a_changed_config_fine_tunes_and_plain_resume_keeps_the_config() {
+    let dir = tempfile::tempdir().expect("tempdir");
+    let mut config = tiny_config(2);
+    config.checkpoint_every = 2;
+    let model_path = dir.path().join("tiny.json");
+    std::fs::write(&model_path, serde_json::to_string(&tiny()).expect("json")).expect("write");
+    let flags =
+        |resume: Option<std::path::PathBuf>, frames: Option<usize>| super::run::TrainFlags {
+            out: dir.path().to_path_buf(),
+            resume,
+            steps: Some(2),
+            frames_per_sample: frames,
+            lr: None,
+            seed: None,
+            model: model_path.display().to_string(),
+            train_config: None,
+            logs: Vec::new(),
+            log_fraction: None,
+        };
+    // A fresh run takes the flags over the defaults.
+    let fresh = flags(None, Some(2)).options().expect("options");
+    assert_eq!(fresh.config.frames_per_sample, 2);
+    assert!(fresh.resume_config.is_none());
+    let options = TrainOptions {
+        config: config.clone(),
+        ..fresh
+    };
+    run_training(&options, |_| {}).expect("run");
+    let checkpoint = dir.path().join(checkpoint_name(2));
+
+    // Plain resume: the checkpoint's config, exactly.
+    let plain = flags(Some(checkpoint.clone()), None)
+        .options()
+        .expect("options");
+    assert!(plain.resume_config.is_none());
+
+    // A changed field: the checkpoint's config with that field replaced.
+    let mut tuned = flags(Some(checkpoint), Some(3)).options().expect("options");
+    let changed = tuned.resume_config.clone().expect("a fine-tune");
+    assert_eq!(changed.frames_per_sample, 3);
+    assert_eq!(
+        changed.seed, config.seed,
+        "other fields come from the checkpoint"
+    );
+    tuned.steps = Some(3);
+    run_training(&tuned, |_| {}).expect("fine-tune");
+    let state: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.path().join(checkpoint_name(3)).join("state.json"))
+            .expect("state"),
+    )
+    .expect("json");
+    assert_eq!(state["step"], 3);
+    assert_eq!(state["train_config"]["frames_per_sample"], 3);
 }

@@ -142,14 +142,18 @@ impl Trainer {
 
     /// Continues the run saved in `checkpoint` exactly. `steps` replaces
     /// the total step count (and so the cosine schedule's end) when given.
+    /// `config`: None continues the checkpoint's training config exactly;
+    /// Some fine-tunes (weights, optimizer state, step and RNG continue,
+    /// samples and hyperparameters follow the new config).
     pub fn resume(
         checkpoint: &Path,
         source: Arc<dyn SampleSource>,
         steps: Option<u64>,
+        config: Option<TrainConfig>,
         device: &Device,
     ) -> Result<Self, TrainError> {
         let state = read_checkpoint_state(checkpoint)?;
-        let mut config = state.train_config.clone();
+        let mut config = config.unwrap_or_else(|| state.train_config.clone());
         if let Some(steps) = steps {
             config.steps = steps;
         }
