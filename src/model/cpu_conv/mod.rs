@@ -37,6 +37,80 @@ fn with_cpu_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<
     f(&values[start..end]).map(Some)
 }
 
+/// A bias tensor's values, when there is one.
+fn bias_values(bias: Option<&Tensor>) -> Result<Option<Vec<f32>>> {
+    bias.map(|b| b.to_vec1::<f32>()).transpose()
+}
+
+/// The kernels' output as a CPU tensor; `None` (the kernel did not apply)
+/// passes through.
+fn cpu_tensor(values: Option<Vec<f32>>, shape: &[usize]) -> Result<Option<Tensor>> {
+    values
+        .map(|v| Tensor::from_vec(v, shape, &Device::Cpu))
+        .transpose()
+}
+
+/// Column and row stride of a gemm operand, in elements.
+#[derive(Clone, Copy)]
+struct Strides {
+    col: isize,
+    row: isize,
+}
+
+impl Strides {
+    /// Row-major with `row` elements per row.
+    fn row_major(row: usize) -> Self {
+        Strides {
+            col: 1,
+            row: row as isize,
+        }
+    }
+}
+
+/// `dst (m x n) = [dst +] lhs (m x k) * rhs (k x n)` in f32, each operand
+/// given by its pointer and strides.
+///
+/// # Safety
+/// Every element the strides address for these sizes must be inside its
+/// buffer, and `dst` must not overlap the operands.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_f32(
+    (m, n, k): (usize, usize, usize),
+    dst: *mut f32,
+    dst_strides: Strides,
+    accumulate: bool,
+    lhs: *const f32,
+    lhs_strides: Strides,
+    rhs: *const f32,
+    rhs_strides: Strides,
+    parallelism: Parallelism,
+) {
+    // SAFETY: forwarded from the caller.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst,
+            dst_strides.col,
+            dst_strides.row,
+            accumulate,
+            lhs,
+            lhs_strides.col,
+            lhs_strides.row,
+            rhs,
+            rhs_strides.col,
+            rhs_strides.row,
+            1.0,
+            1.0,
+            false,
+            false,
+            false,
+            parallelism,
+        )
+    }
+}
+
 /// One frame's (C_in, h, w) planes zero-padded by `pad` pixels, channel-major,
 /// so each row is one memcpy; `relu` applies ReLU on the way (fused: the
 /// DPT's residual units convolve relu(x)).
@@ -149,25 +223,24 @@ fn gemm_conv_frame(
             // rhs is the (c_in x c_out) tap of the (c_out, c_in, k, k) weight
             // (strides k*k and k*k*c_in). dst is (rows x c_out), column stride rows.
             unsafe {
-                gemm::gemm(
-                    rows,
-                    c_out,
-                    c_in,
+                gemm_f32(
+                    (rows, c_out, c_in),
                     grid.as_mut_ptr(),
-                    rows as isize,
-                    1,
+                    Strides {
+                        col: rows as isize,
+                        row: 1,
+                    },
                     tap != 0,
                     prepared.as_ptr().add(offset),
-                    plane as isize,
-                    1,
+                    Strides {
+                        col: plane as isize,
+                        row: 1,
+                    },
                     ops.weight.as_ptr().add(tap),
-                    (k * k * c_in) as isize,
-                    (k * k) as isize,
-                    1.0,
-                    1.0,
-                    false,
-                    false,
-                    false,
+                    Strides {
+                        col: (k * k * c_in) as isize,
+                        row: (k * k) as isize,
+                    },
                     parallelism,
                 );
             }
@@ -214,10 +287,7 @@ fn conv_same_with(
     let x = x.contiguous()?;
     let weight = weight.contiguous()?;
     let residual = residual.map(Tensor::contiguous).transpose()?;
-    let bias_values: Option<Vec<f32>> = match bias {
-        Some(b) => Some(b.to_vec1::<f32>()?),
-        None => None,
-    };
+    let bias_values = bias_values(bias)?;
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
             let run = |residual_values: Option<&[f32]>| {
@@ -239,10 +309,7 @@ fn conv_same_with(
             }
         })
     })?;
-    match computed.flatten().flatten() {
-        Some(out) => Ok(Some(Tensor::from_vec(out, (n, c_out, h, w), &Device::Cpu)?)),
-        None => Ok(None),
-    }
+    cpu_tensor(computed.flatten().flatten(), &[n, c_out, h, w])
 }
 
 /// All frames of a "same" conv: frames in parallel where there are enough
@@ -382,10 +449,7 @@ pub fn conv3x3_strided(
     let depth = c_in * 9;
     let x = x.contiguous()?;
     let weight = weight.contiguous()?;
-    let bias_values: Option<Vec<f32>> = match bias {
-        Some(b) => Some(b.to_vec1::<f32>()?),
-        None => None,
-    };
+    let bias_values = bias_values(bias)?;
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
             let mut out = vec![0f32; n * c_out * pixels];
@@ -423,25 +487,15 @@ pub fn conv3x3_strided(
                     // (c_out x depth) row-major kernel, rhs (depth x pixels)
                     // row-major `patches`; slices have exactly these sizes.
                     unsafe {
-                        gemm::gemm(
-                            c_out,
-                            pixels,
-                            depth,
+                        gemm_f32(
+                            (c_out, pixels, depth),
                             o.as_mut_ptr(),
-                            1,
-                            pixels as isize,
+                            Strides::row_major(pixels),
                             bias_values.is_some(),
                             kernel.as_ptr(),
-                            1,
-                            depth as isize,
+                            Strides::row_major(depth),
                             patches.as_ptr(),
-                            1,
-                            pixels as isize,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
+                            Strides::row_major(pixels),
                             Parallelism::None,
                         );
                     }
@@ -449,12 +503,5 @@ pub fn conv3x3_strided(
             Ok(out)
         })
     })?;
-    match computed.flatten() {
-        Some(out) => Ok(Some(Tensor::from_vec(
-            out,
-            (n, c_out, out_h, out_w),
-            &Device::Cpu,
-        )?)),
-        None => Ok(None),
-    }
+    cpu_tensor(computed.flatten(), &[n, c_out, out_h, out_w])
 }

@@ -1,11 +1,11 @@
 //! DPT reassembly and resampling on the CPU: patch tokens to feature maps,
 //! kernel == stride transposed convs, bilinear resizing. No backward.
 
-use candle_core::{Device, Result, Tensor};
+use candle_core::{Result, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::with_cpu_slice;
+use super::{bias_values, cpu_tensor, gemm_f32, with_cpu_slice, Strides};
 
 /// 1×1 conv of patch tokens (N, P, C), read as the (N, C, rows, cols) map
 /// they form, by (C_out, C, 1, 1): per frame one gemm whose right operand
@@ -26,10 +26,7 @@ pub fn tokens_conv1x1(
     }
     let tokens = tokens.contiguous()?;
     let weight = weight.contiguous()?;
-    let bias_values: Option<Vec<f32>> = match bias {
-        Some(b) => Some(b.to_vec1::<f32>()?),
-        None => None,
-    };
+    let bias_values = bias_values(bias)?;
     let computed = with_cpu_slice(&tokens, |input| {
         with_cpu_slice(&weight, |kernel| {
             let mut out = vec![0f32; n * c_out * p];
@@ -45,25 +42,18 @@ pub fn tokens_conv1x1(
                     // (c_out x c) row-major kernel; rhs (c x p) with element
                     // (ci, t) at t*c + ci in the frame's (p, c) tokens.
                     unsafe {
-                        gemm::gemm(
-                            c_out,
-                            p,
-                            c,
+                        gemm_f32(
+                            (c_out, p, c),
                             o.as_mut_ptr(),
-                            1,
-                            p as isize,
+                            Strides::row_major(p),
                             bias_values.is_some(),
                             kernel.as_ptr(),
-                            1,
-                            c as isize,
+                            Strides::row_major(c),
                             frame.as_ptr(),
-                            c as isize,
-                            1,
-                            1.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
+                            Strides {
+                                col: c as isize,
+                                row: 1,
+                            },
                             Parallelism::None,
                         );
                     }
@@ -71,14 +61,7 @@ pub fn tokens_conv1x1(
             Ok(out)
         })
     })?;
-    match computed.flatten() {
-        Some(out) => Ok(Some(Tensor::from_vec(
-            out,
-            (n, c_out, rows, cols),
-            &Device::Cpu,
-        )?)),
-        None => Ok(None),
-    }
+    cpu_tensor(computed.flatten(), &[n, c_out, rows, cols])
 }
 
 /// Transposed conv with kernel == stride == `k` (DPT's reassemble
@@ -109,25 +92,18 @@ pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Opti
                     // with element (r, ci) at ci*rows + r in the (c, c_out,
                     // k, k) weight; rhs the frame's (c x pixels) planes.
                     unsafe {
-                        gemm::gemm(
-                            rows,
-                            pixels,
-                            c,
+                        gemm_f32(
+                            (rows, pixels, c),
                             grid.as_mut_ptr(),
-                            1,
-                            pixels as isize,
+                            Strides::row_major(pixels),
                             false,
                             kernel.as_ptr(),
-                            rows as isize,
-                            1,
+                            Strides {
+                                col: rows as isize,
+                                row: 1,
+                            },
                             frame.as_ptr(),
-                            1,
-                            pixels as isize,
-                            0.0,
-                            1.0,
-                            false,
-                            false,
-                            false,
+                            Strides::row_major(pixels),
                             Parallelism::None,
                         );
                     }
@@ -149,14 +125,7 @@ pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Opti
             Ok(out)
         })
     })?;
-    match computed.flatten() {
-        Some(out) => Ok(Some(Tensor::from_vec(
-            out,
-            (n, c_out, h * k, w * k),
-            &Device::Cpu,
-        )?)),
-        None => Ok(None),
-    }
+    cpu_tensor(computed.flatten(), &[n, c_out, h * k, w * k])
 }
 
 /// Bilinear resize of (N, C, H, W) with align_corners = true, planes in
@@ -207,12 +176,5 @@ pub fn resize_bilinear_align_corners(
             });
         Ok(out)
     })?;
-    match computed {
-        Some(out) => Ok(Some(Tensor::from_vec(
-            out,
-            (n, c, out_h, out_w),
-            &Device::Cpu,
-        )?)),
-        None => Ok(None),
-    }
+    cpu_tensor(computed, &[n, c, out_h, out_w])
 }
