@@ -42,6 +42,16 @@ fn bias_values(bias: Option<&Tensor>) -> Result<Option<Vec<f32>>> {
     bias.map(|b| b.to_vec1::<f32>()).transpose()
 }
 
+/// Fills each `plane`-sized chunk of `out` with its channel's bias, so a
+/// gemm can accumulate onto it; no-op without bias.
+fn fill_bias(out: &mut [f32], plane: usize, bias: Option<&[f32]>) {
+    if let Some(bias) = bias {
+        for (chunk, &b) in out.chunks_mut(plane).zip(bias) {
+            chunk.fill(b);
+        }
+    }
+}
+
 /// The kernels' output as a CPU tensor; `None` (the kernel did not apply)
 /// passes through.
 fn cpu_tensor(values: Option<Vec<f32>>, shape: &[usize]) -> Result<Option<Tensor>> {
@@ -478,11 +488,7 @@ pub fn conv3x3_strided(
                             }
                         }
                     }
-                    if let Some(b) = &bias_values {
-                        for (plane, &bias) in o.chunks_mut(pixels).zip(b) {
-                            plane.fill(bias);
-                        }
-                    }
+                    fill_bias(o, pixels, bias_values.as_deref());
                     // SAFETY: dst (c_out x pixels) row-major in `o`, lhs the
                     // (c_out x depth) row-major kernel, rhs (depth x pixels)
                     // row-major `patches`; slices have exactly these sizes.

@@ -5,7 +5,7 @@ use candle_core::{Result, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::{bias_values, cpu_tensor, gemm_f32, with_cpu_slice, Strides};
+use super::{bias_values, cpu_tensor, fill_bias, gemm_f32, with_cpu_slice, Strides};
 
 /// 1×1 conv of patch tokens (N, P, C), read as the (N, C, rows, cols) map
 /// they form, by (C_out, C, 1, 1): per frame one gemm whose right operand
@@ -33,11 +33,7 @@ pub fn tokens_conv1x1(
             out.par_chunks_mut(c_out * p)
                 .zip(input.par_chunks(p * c))
                 .for_each(|(o, frame)| {
-                    if let Some(b) = &bias_values {
-                        for (plane, &bias) in o.chunks_mut(p).zip(b) {
-                            plane.fill(bias);
-                        }
-                    }
+                    fill_bias(o, p, bias_values.as_deref());
                     // SAFETY: dst (c_out x p) row-major in `o`; lhs the
                     // (c_out x c) row-major kernel; rhs (c x p) with element
                     // (ci, t) at t*c + ci in the frame's (p, c) tokens.
