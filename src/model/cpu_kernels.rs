@@ -9,6 +9,8 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::par_buffer::par_zeroed;
+
 /// exp(x) for f32 with relative error ~2e-7 over the clamped range.
 #[inline(always)]
 fn fast_exp(x: f32) -> f32 {
@@ -164,10 +166,9 @@ impl CustomOp1 for Gelu {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let input = contiguous_f32(storage, layout, self.name())?;
-        let mut out = vec![0f32; input.len()];
-        out.par_chunks_mut(16_384)
-            .zip(input.par_chunks(16_384))
-            .for_each(|(o, i)| gelu_slice(i, o));
+        let out = par_zeroed(input.len(), 16_384, |index, o| {
+            gelu_slice(&input[index * 16_384..][..o.len()], o)
+        });
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
 }
@@ -426,35 +427,33 @@ pub fn linear(
     if xs.len() != rows * in_dim || ws.len() != out_dim * in_dim || bs.len() != out_dim {
         candle_core::bail!("linear: shapes do not match the weight ({out_dim}, {in_dim})");
     }
-    let mut out = vec![0f32; rows * out_dim];
     let rows_per_task = (16_384 / out_dim.max(1)).max(1);
     let chunk = rows_per_task * out_dim;
-    match &rv {
+    let mut out = match &rv {
         Some(rv) => {
             let rs = rv.values();
-            if rs.len() != out.len() {
+            if rs.len() != rows * out_dim {
                 candle_core::bail!(
                     "linear: residual has {} values, expected {}",
                     rs.len(),
-                    out.len()
+                    rows * out_dim
                 );
             }
-            out.par_chunks_mut(chunk)
-                .zip(rs.par_chunks(chunk))
-                .for_each(|(o, r)| {
-                    for (o_row, r_row) in o.chunks_mut(out_dim).zip(r.chunks(out_dim)) {
-                        for ((o, &r), &b) in o_row.iter_mut().zip(r_row).zip(bs) {
-                            *o = r + b;
-                        }
+            par_zeroed(rows * out_dim, chunk, |index, o| {
+                let r = &rs[index * chunk..][..o.len()];
+                for (o_row, r_row) in o.chunks_mut(out_dim).zip(r.chunks(out_dim)) {
+                    for ((o, &r), &b) in o_row.iter_mut().zip(r_row).zip(bs) {
+                        *o = r + b;
                     }
-                });
+                }
+            })
         }
-        None => out.par_chunks_mut(chunk).for_each(|o| {
+        None => par_zeroed(rows * out_dim, chunk, |_, o| {
             for o_row in o.chunks_mut(out_dim) {
                 o_row.copy_from_slice(bs);
             }
         }),
-    }
+    };
     // SAFETY: dst is rows x out_dim row-major (`out`), lhs rows x in_dim
     // row-major (`xs`), rhs = W^T with W (out_dim, in_dim) row-major; lengths
     // checked above.
@@ -550,15 +549,13 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resu
     if w.len() != dim || b.len() != dim {
         candle_core::bail!("layer_norm: weight has {} values, rows have {dim}", w.len());
     }
-    let mut out = vec![0f32; x.len()];
     let chunk = (16_384 / dim).max(1) * dim;
-    out.par_chunks_mut(chunk)
-        .zip(x.par_chunks(chunk))
-        .for_each(|(o, i)| {
-            for (o, i) in o.chunks_mut(dim).zip(i.chunks(dim)) {
-                layer_norm_row(i, w, b, eps as f32, o);
-            }
-        });
+    let out = par_zeroed(x.len(), chunk, |index, o| {
+        let i = &x[index * chunk..][..o.len()];
+        for (o, i) in o.chunks_mut(dim).zip(i.chunks(dim)) {
+            layer_norm_row(i, w, b, eps as f32, o);
+        }
+    });
     drop((xv, wv, bv));
     Ok(Some(Tensor::from_vec(out, xs.dims(), xs.device())?))
 }
@@ -588,29 +585,26 @@ pub fn assemble_raymap(
     };
     let (ray_values, centre_values) = (rays_view.values(), centres_view.values());
     let (h, w) = (rows * patch, cols * patch);
-    let mut out = vec![0f32; n * h * w * 6];
-    out.par_chunks_mut(h * w * 6)
-        .enumerate()
-        .for_each(|(frame, frame_out)| {
-            let centre = &centre_values[frame * 3..frame * 3 + 3];
-            let frame_rays =
-                &ray_values[frame * patches * per_patch..(frame + 1) * patches * per_patch];
-            for y in 0..h {
-                let (r, py) = (y / patch, y % patch);
-                for x in 0..w {
-                    let (c, px) = (x / patch, x % patch);
-                    let at = (r * cols + c) * per_patch + (py * patch + px) * 3;
-                    let d = &frame_rays[at..at + 3];
-                    // Same epsilon as ops::normalize_last_dim.
-                    let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-12).sqrt();
-                    let o = &mut frame_out[(y * w + x) * 6..(y * w + x + 1) * 6];
-                    o[0] = d[0] / norm;
-                    o[1] = d[1] / norm;
-                    o[2] = d[2] / norm;
-                    o[3..6].copy_from_slice(centre);
-                }
+    let out = par_zeroed(n * h * w * 6, h * w * 6, |frame, frame_out| {
+        let centre = &centre_values[frame * 3..frame * 3 + 3];
+        let frame_rays =
+            &ray_values[frame * patches * per_patch..(frame + 1) * patches * per_patch];
+        for y in 0..h {
+            let (r, py) = (y / patch, y % patch);
+            for x in 0..w {
+                let (c, px) = (x / patch, x % patch);
+                let at = (r * cols + c) * per_patch + (py * patch + px) * 3;
+                let d = &frame_rays[at..at + 3];
+                // Same epsilon as ops::normalize_last_dim.
+                let norm = (d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + 1e-12).sqrt();
+                let o = &mut frame_out[(y * w + x) * 6..(y * w + x + 1) * 6];
+                o[0] = d[0] / norm;
+                o[1] = d[1] / norm;
+                o[2] = d[2] / norm;
+                o[3..6].copy_from_slice(centre);
             }
-        });
+        }
+    });
     Ok(Some(Tensor::from_vec(out, (n, h, w, 6), rays.device())?))
 }
 

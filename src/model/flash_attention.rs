@@ -12,6 +12,8 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
+use super::par_buffer::par_zeroed;
+
 /// Queries per register tile.
 const QUERIES: usize = 8;
 /// Vectors (of 16 keys) per register tile of scores.
@@ -94,11 +96,10 @@ pub fn attention(
     assert_eq!(out.len(), batch * tokens * dim, "output size");
     // K transposed per (batch, head): (head_dim, padded keys), zero padding,
     // so 16 consecutive keys of one dimension are one vector load.
-    let mut keys_t = vec![0f32; batch * heads * head_dim * padded];
-    keys_t
-        .par_chunks_mut(head_dim * padded)
-        .enumerate()
-        .for_each(|(bh, chunk)| {
+    let keys_t = par_zeroed(
+        batch * heads * head_dim * padded,
+        head_dim * padded,
+        |bh, chunk| {
             let (b, h) = (bh / heads, bh % heads);
             for t in 0..tokens {
                 let src = &qkv[(b * tokens + t) * row + dim + h * head_dim..][..head_dim];
@@ -106,7 +107,8 @@ pub fn attention(
                     chunk[d * padded + t] = value;
                 }
             }
-        });
+        },
+    );
     let tiles = tokens.div_ceil(QUERIES);
     let out_ptr = OutPtr(out.as_mut_ptr());
     (0..batch * heads * tiles).into_par_iter().for_each(|task| {

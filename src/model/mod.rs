@@ -23,6 +23,7 @@ mod init;
 mod layers;
 mod metadata;
 mod ops;
+mod par_buffer;
 mod rig3r;
 mod transformer;
 

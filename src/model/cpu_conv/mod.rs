@@ -13,6 +13,8 @@ use candle_core::{DType, Device, Result, Storage, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
+use super::par_buffer::par_zeroed;
+
 #[cfg(target_arch = "x86_64")]
 mod direct;
 mod resample;
@@ -335,7 +337,6 @@ fn conv_frames(
     let (c_in, c_out, h, w) = (ops.c_in, ops.c_out, ops.h, ops.w);
     let frame_in = c_in * h * w;
     let frame_out = c_out * h * w;
-    let mut out = vec![0f32; n * frame_out];
     let pad = ops.kernel / 2;
     let prepared = |frame| prepare_frame(frame, c_in, h, w, pad, relu_input);
     let parallel_frames = n >= rayon::current_num_threads();
@@ -381,26 +382,24 @@ fn conv_frames(
             };
         };
         if parallel_frames {
-            out.par_chunks_mut(frame_out)
-                .zip(input.par_chunks(frame_in))
+            return par_zeroed(n * frame_out, frame_out, |frame, o| {
+                let padded = prepared(&input[frame * frame_in..(frame + 1) * frame_in]);
+                for (index, o) in o.chunks_mut(block_len).enumerate() {
+                    block(frame, &padded, index, o);
+                }
+            });
+        }
+        // Few frames: each frame's oc blocks across the threads.
+        let mut out = vec![0f32; n * frame_out];
+        for (frame, (o, i)) in out
+            .chunks_mut(frame_out)
+            .zip(input.chunks(frame_in))
+            .enumerate()
+        {
+            let padded = prepared(i);
+            o.par_chunks_mut(block_len)
                 .enumerate()
-                .for_each(|(frame, (o, i))| {
-                    let padded = prepared(i);
-                    for (index, o) in o.chunks_mut(block_len).enumerate() {
-                        block(frame, &padded, index, o);
-                    }
-                });
-        } else {
-            for (frame, (o, i)) in out
-                .chunks_mut(frame_out)
-                .zip(input.chunks(frame_in))
-                .enumerate()
-            {
-                let padded = prepared(i);
-                o.par_chunks_mut(block_len)
-                    .enumerate()
-                    .for_each(|(index, o)| block(frame, &padded, index, o));
-            }
+                .for_each(|(index, o)| block(frame, &padded, index, o));
         }
         return out;
     }
@@ -409,32 +408,29 @@ fn conv_frames(
             .map(|r| &r[frame * frame_out..(frame + 1) * frame_out])
     };
     if parallel_frames {
-        out.par_chunks_mut(frame_out)
-            .zip(input.par_chunks(frame_in))
-            .enumerate()
-            .for_each(|(frame, (o, i))| {
-                gemm_conv_frame(
-                    &prepared(i),
-                    ops,
-                    frame_residual(frame),
-                    Parallelism::None,
-                    o,
-                )
-            });
-    } else {
-        for (frame, (o, i)) in out
-            .chunks_mut(frame_out)
-            .zip(input.chunks(frame_in))
-            .enumerate()
-        {
+        return par_zeroed(n * frame_out, frame_out, |frame, o| {
             gemm_conv_frame(
-                &prepared(i),
+                &prepared(&input[frame * frame_in..(frame + 1) * frame_in]),
                 ops,
                 frame_residual(frame),
-                Parallelism::Rayon(0),
+                Parallelism::None,
                 o,
-            );
-        }
+            )
+        });
+    }
+    let mut out = vec![0f32; n * frame_out];
+    for (frame, (o, i)) in out
+        .chunks_mut(frame_out)
+        .zip(input.chunks(frame_in))
+        .enumerate()
+    {
+        gemm_conv_frame(
+            &prepared(i),
+            ops,
+            frame_residual(frame),
+            Parallelism::Rayon(0),
+            o,
+        );
     }
     out
 }
@@ -462,50 +458,48 @@ pub fn conv3x3_strided(
     let bias_values = bias_values(bias)?;
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
-            let mut out = vec![0f32; n * c_out * pixels];
-            out.par_chunks_mut(c_out * pixels)
-                .zip(input.par_chunks(c_in * h * w))
-                .for_each(|(o, frame)| {
-                    // patches[(ci*9 + tap) * pixels + p], zero outside the image.
-                    let mut patches = vec![0f32; depth * pixels];
-                    for ci in 0..c_in {
-                        let plane = &frame[ci * h * w..(ci + 1) * h * w];
-                        for kh in 0..3 {
-                            for kw in 0..3 {
-                                let row = &mut patches[(ci * 9 + kh * 3 + kw) * pixels..][..pixels];
-                                for oy in 0..out_h {
-                                    let y = (oy * stride + kh).wrapping_sub(1);
-                                    if y >= h {
-                                        continue;
-                                    }
-                                    for ox in 0..out_w {
-                                        let x = (ox * stride + kw).wrapping_sub(1);
-                                        if x < w {
-                                            row[oy * out_w + ox] = plane[y * w + x];
-                                        }
+            let out = par_zeroed(n * c_out * pixels, c_out * pixels, |index, o| {
+                let frame = &input[index * c_in * h * w..(index + 1) * c_in * h * w];
+                // patches[(ci*9 + tap) * pixels + p], zero outside the image.
+                let mut patches = vec![0f32; depth * pixels];
+                for ci in 0..c_in {
+                    let plane = &frame[ci * h * w..(ci + 1) * h * w];
+                    for kh in 0..3 {
+                        for kw in 0..3 {
+                            let row = &mut patches[(ci * 9 + kh * 3 + kw) * pixels..][..pixels];
+                            for oy in 0..out_h {
+                                let y = (oy * stride + kh).wrapping_sub(1);
+                                if y >= h {
+                                    continue;
+                                }
+                                for ox in 0..out_w {
+                                    let x = (ox * stride + kw).wrapping_sub(1);
+                                    if x < w {
+                                        row[oy * out_w + ox] = plane[y * w + x];
                                     }
                                 }
                             }
                         }
                     }
-                    fill_bias(o, pixels, bias_values.as_deref());
-                    // SAFETY: dst (c_out x pixels) row-major in `o`, lhs the
-                    // (c_out x depth) row-major kernel, rhs (depth x pixels)
-                    // row-major `patches`; slices have exactly these sizes.
-                    unsafe {
-                        gemm_f32(
-                            (c_out, pixels, depth),
-                            o.as_mut_ptr(),
-                            Strides::row_major(pixels),
-                            bias_values.is_some(),
-                            kernel.as_ptr(),
-                            Strides::row_major(depth),
-                            patches.as_ptr(),
-                            Strides::row_major(pixels),
-                            Parallelism::None,
-                        );
-                    }
-                });
+                }
+                fill_bias(o, pixels, bias_values.as_deref());
+                // SAFETY: dst (c_out x pixels) row-major in `o`, lhs the
+                // (c_out x depth) row-major kernel, rhs (depth x pixels)
+                // row-major `patches`; slices have exactly these sizes.
+                unsafe {
+                    gemm_f32(
+                        (c_out, pixels, depth),
+                        o.as_mut_ptr(),
+                        Strides::row_major(pixels),
+                        bias_values.is_some(),
+                        kernel.as_ptr(),
+                        Strides::row_major(depth),
+                        patches.as_ptr(),
+                        Strides::row_major(pixels),
+                        Parallelism::None,
+                    );
+                }
+            });
             Ok(out)
         })
     })?;

@@ -3,9 +3,9 @@
 
 use candle_core::{Result, Tensor};
 use gemm::Parallelism;
-use rayon::prelude::*;
 
 use super::{bias_values, cpu_tensor, fill_bias, gemm_f32, with_cpu_slice, Strides};
+use crate::model::par_buffer::par_zeroed;
 
 /// 1×1 conv of patch tokens (N, P, C), read as the (N, C, rows, cols) map
 /// they form, by (C_out, C, 1, 1): per frame one gemm whose right operand
@@ -29,31 +29,29 @@ pub fn tokens_conv1x1(
     let bias_values = bias_values(bias)?;
     let computed = with_cpu_slice(&tokens, |input| {
         with_cpu_slice(&weight, |kernel| {
-            let mut out = vec![0f32; n * c_out * p];
-            out.par_chunks_mut(c_out * p)
-                .zip(input.par_chunks(p * c))
-                .for_each(|(o, frame)| {
-                    fill_bias(o, p, bias_values.as_deref());
-                    // SAFETY: dst (c_out x p) row-major in `o`; lhs the
-                    // (c_out x c) row-major kernel; rhs (c x p) with element
-                    // (ci, t) at t*c + ci in the frame's (p, c) tokens.
-                    unsafe {
-                        gemm_f32(
-                            (c_out, p, c),
-                            o.as_mut_ptr(),
-                            Strides::row_major(p),
-                            bias_values.is_some(),
-                            kernel.as_ptr(),
-                            Strides::row_major(c),
-                            frame.as_ptr(),
-                            Strides {
-                                col: c as isize,
-                                row: 1,
-                            },
-                            Parallelism::None,
-                        );
-                    }
-                });
+            let out = par_zeroed(n * c_out * p, c_out * p, |index, o| {
+                let frame = &input[index * p * c..(index + 1) * p * c];
+                fill_bias(o, p, bias_values.as_deref());
+                // SAFETY: dst (c_out x p) row-major in `o`; lhs the
+                // (c_out x c) row-major kernel; rhs (c x p) with element
+                // (ci, t) at t*c + ci in the frame's (p, c) tokens.
+                unsafe {
+                    gemm_f32(
+                        (c_out, p, c),
+                        o.as_mut_ptr(),
+                        Strides::row_major(p),
+                        bias_values.is_some(),
+                        kernel.as_ptr(),
+                        Strides::row_major(c),
+                        frame.as_ptr(),
+                        Strides {
+                            col: c as isize,
+                            row: 1,
+                        },
+                        Parallelism::None,
+                    );
+                }
+            });
             Ok(out)
         })
     })?;
@@ -78,46 +76,44 @@ pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Opti
     let (out_w, out_plane) = (w * k, h * w * taps);
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
-            let mut out = vec![0f32; n * c_out * out_plane];
-            out.par_chunks_mut(c_out * out_plane)
-                .zip(input.par_chunks(c * pixels))
-                .for_each(|(o, frame)| {
-                    let rows = c_out * taps;
-                    let mut grid = vec![0f32; rows * pixels];
-                    // SAFETY: dst (rows x pixels) row-major; lhs (rows x c)
-                    // with element (r, ci) at ci*rows + r in the (c, c_out,
-                    // k, k) weight; rhs the frame's (c x pixels) planes.
-                    unsafe {
-                        gemm_f32(
-                            (rows, pixels, c),
-                            grid.as_mut_ptr(),
-                            Strides::row_major(pixels),
-                            false,
-                            kernel.as_ptr(),
-                            Strides {
-                                col: rows as isize,
-                                row: 1,
-                            },
-                            frame.as_ptr(),
-                            Strides::row_major(pixels),
-                            Parallelism::None,
-                        );
-                    }
-                    for (co, plane) in o.chunks_mut(out_plane).enumerate() {
-                        let b = bias_values[co];
-                        for ky in 0..k {
-                            for kx in 0..k {
-                                let src = &grid[(co * taps + ky * k + kx) * pixels..][..pixels];
-                                for y in 0..h {
-                                    let dst_row = (y * k + ky) * out_w + kx;
-                                    for x in 0..w {
-                                        plane[dst_row + x * k] = src[y * w + x] + b;
-                                    }
+            let out = par_zeroed(n * c_out * out_plane, c_out * out_plane, |index, o| {
+                let frame = &input[index * c * pixels..(index + 1) * c * pixels];
+                let rows = c_out * taps;
+                let mut grid = vec![0f32; rows * pixels];
+                // SAFETY: dst (rows x pixels) row-major; lhs (rows x c)
+                // with element (r, ci) at ci*rows + r in the (c, c_out,
+                // k, k) weight; rhs the frame's (c x pixels) planes.
+                unsafe {
+                    gemm_f32(
+                        (rows, pixels, c),
+                        grid.as_mut_ptr(),
+                        Strides::row_major(pixels),
+                        false,
+                        kernel.as_ptr(),
+                        Strides {
+                            col: rows as isize,
+                            row: 1,
+                        },
+                        frame.as_ptr(),
+                        Strides::row_major(pixels),
+                        Parallelism::None,
+                    );
+                }
+                for (co, plane) in o.chunks_mut(out_plane).enumerate() {
+                    let b = bias_values[co];
+                    for ky in 0..k {
+                        for kx in 0..k {
+                            let src = &grid[(co * taps + ky * k + kx) * pixels..][..pixels];
+                            for y in 0..h {
+                                let dst_row = (y * k + ky) * out_w + kx;
+                                for x in 0..w {
+                                    plane[dst_row + x * k] = src[y * w + x] + b;
                                 }
                             }
                         }
                     }
-                });
+                }
+            });
             Ok(out)
         })
     })?;
@@ -150,26 +146,24 @@ pub fn resize_bilinear_align_corners(
     };
     let (rows, cols) = (taps(out_h, h), taps(out_w, w));
     let computed = with_cpu_slice(&x, |input| {
-        let mut out = vec![0f32; n * c * out_h * out_w];
-        out.par_chunks_mut(out_h * out_w)
-            .zip(input.par_chunks(h * w))
-            .for_each(|(o, plane)| {
-                // Separable: every input row resized along x once, then each
-                // output row one blend of two such rows (vectorizes).
-                let mut wide = vec![0f32; h * out_w];
-                for (wide_row, row) in wide.chunks_mut(out_w).zip(plane.chunks(w)) {
-                    for (v, &(x0, x1, wx)) in wide_row.iter_mut().zip(&cols) {
-                        *v = row[x0] + (row[x1] - row[x0]) * wx;
-                    }
+        let out = par_zeroed(n * c * out_h * out_w, out_h * out_w, |index, o| {
+            let plane = &input[index * h * w..(index + 1) * h * w];
+            // Separable: every input row resized along x once, then each
+            // output row one blend of two such rows (vectorizes).
+            let mut wide = vec![0f32; h * out_w];
+            for (wide_row, row) in wide.chunks_mut(out_w).zip(plane.chunks(w)) {
+                for (v, &(x0, x1, wx)) in wide_row.iter_mut().zip(&cols) {
+                    *v = row[x0] + (row[x1] - row[x0]) * wx;
                 }
-                for (o_row, &(y0, y1, wy)) in o.chunks_mut(out_w).zip(&rows) {
-                    let top = &wide[y0 * out_w..(y0 + 1) * out_w];
-                    let bottom = &wide[y1 * out_w..(y1 + 1) * out_w];
-                    for ((v, t), b) in o_row.iter_mut().zip(top).zip(bottom) {
-                        *v = t + (b - t) * wy;
-                    }
+            }
+            for (o_row, &(y0, y1, wy)) in o.chunks_mut(out_w).zip(&rows) {
+                let top = &wide[y0 * out_w..(y0 + 1) * out_w];
+                let bottom = &wide[y1 * out_w..(y1 + 1) * out_w];
+                for ((v, t), b) in o_row.iter_mut().zip(top).zip(bottom) {
+                    *v = t + (b - t) * wy;
                 }
-            });
+            }
+        });
         Ok(out)
     })?;
     cpu_tensor(computed, &[n, c, out_h, out_w])
