@@ -560,6 +560,43 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resu
     Ok(Some(Tensor::from_vec(out, xs.dims(), xs.device())?))
 }
 
+/// Point head output in one pass: the final conv's (N, 4, H, W) planes ->
+/// pointmap (N, H, W, 3) and confidence (N, H, W) = 1 + exp(clamp(x, ±80)),
+/// the same as permute + narrow + contiguous + clamp + exp + add, which as
+/// separate candle ops took ~6 ms of a 24-frame small forward. `None`
+/// where the CPU kernel does not apply.
+pub fn assemble_pointmap(planes: &Tensor) -> Result<Option<(Tensor, Tensor)>> {
+    let (n, channels, h, w) = planes.dims4()?;
+    if channels != 4 {
+        candle_core::bail!("point head: expected 4 output channels, got {channels}");
+    }
+    let Some(view) = cpu_view(planes) else {
+        return Ok(None);
+    };
+    let values = view.values();
+    let pixels = h * w;
+    let points = par_zeroed(n * pixels * 3, pixels * 3, |frame, frame_points| {
+        let frame_planes = &values[frame * 4 * pixels..][..3 * pixels];
+        for (pixel, point) in frame_points.chunks_exact_mut(3).enumerate() {
+            for (axis, value) in point.iter_mut().enumerate() {
+                *value = frame_planes[axis * pixels + pixel];
+            }
+        }
+    });
+    let confidence = par_zeroed(n * pixels, pixels, |frame, frame_confidence| {
+        let logits = &values[(frame * 4 + 3) * pixels..][..pixels];
+        for (c, &x) in frame_confidence.iter_mut().zip(logits) {
+            *c = 1.0 + fast_exp(x.clamp(-80.0, 80.0));
+        }
+    });
+    drop(view);
+    let device = planes.device();
+    Ok(Some((
+        Tensor::from_vec(points, (n, h, w, 3), device)?,
+        Tensor::from_vec(confidence, (n, h, w), device)?,
+    )))
+}
+
 /// Raymap head output in one pass: per-patch ray values (N, P, p*p*3) and
 /// one centre per frame (N, 3) -> (N, H, W, 6) `[unit direction, centre]`,
 /// the same as reshape + permute + normalize + broadcast + cat, which as
@@ -628,9 +665,13 @@ mod tests {
     #[test]
     fn fused_attention_matches_the_gemm_path() {
         // (batch, tokens, heads, head_dim): key and query tails, one token,
-        // every head size the AVX-512 kernel takes, and one it does not.
+        // several 192-key blocks, every head size the AVX-512 kernel takes,
+        // and one it does not.
         for (batch, tokens, heads, head_dim) in [
             (2, 64, 4, 32),
+            (1, 401, 2, 32),
+            (1, 250, 1, 64),
+            (2, 385, 1, 16),
             (1, 100, 2, 16),
             (1, 7, 1, 64),
             (1, 131, 3, 48),

@@ -2,11 +2,14 @@
 //!
 //! The gemm path of `cpu_kernels::attention_from_qkv` writes each (queries x
 //! T) score block to memory, runs a softmax over it and reads it back for
-//! P V. Here a tile of 8 queries walks the keys in blocks of 192: scores
-//! 48 keys at a time in 24 registers (stored to an L1 scratch), then an
-//! online softmax step per block (running max and sum per query, the output
-//! rescaled when the max grows) and the block's P V product, so scores
-//! never leave L1 and each query does one horizontal max and sum per block.
+//! P V. Here a tile of queries walks the keys in blocks of 192: a score
+//! tile in 24 registers (12 queries x 32 keys for 32-wide heads; the tile
+//! shape is chosen so the queries' output accumulators also fit in 24
+//! registers), whose row maxima are taken before it is stored to an L1
+//! scratch, then an online softmax step per block (running max and sum per
+//! query, the output rescaled when the max grows) and the block's P V
+//! product over V packed per head, so scores never leave L1 and each query
+//! does one horizontal max and sum per block.
 
 use std::arch::x86_64::*;
 
@@ -14,16 +17,14 @@ use rayon::prelude::*;
 
 use super::par_buffer::par_zeroed;
 
-/// Queries per register tile.
-const QUERIES: usize = 8;
-/// Vectors (of 16 keys) per register tile of scores.
-const KEY_VECTORS: usize = 3;
-const TILE_KEYS: usize = KEY_VECTORS * 16;
-/// Keys per softmax block (4 register tiles).
-const KEYS: usize = 4 * TILE_KEYS;
+/// Keys per softmax block: a multiple of every register tile's keys (16,
+/// 32, 48, 64).
+const KEYS: usize = 192;
 const BLOCK_VECTORS: usize = KEYS / 16;
 /// Largest head dimension handled (4 vectors of output per query).
 const MAX_HEAD_DIM: usize = 64;
+/// Largest query tile (the one for 16-wide heads).
+const MAX_QUERIES: usize = 24;
 
 /// Fewest tokens for which the kernel beats the gemm path: with the
 /// encoder's 64 tokens per frame the transposed-K copy and the 192-key block
@@ -109,25 +110,59 @@ pub fn attention(
             }
         },
     );
-    let tiles = tokens.div_ceil(QUERIES);
+    // V per (batch, head) as (tokens, head_dim): the P V loop walks it
+    // sequentially instead of striding over whole qkv rows.
+    let values = par_zeroed(
+        batch * heads * tokens * head_dim,
+        tokens * head_dim,
+        |bh, chunk| {
+            let (b, h) = (bh / heads, bh % heads);
+            for (t, dst) in chunk.chunks_mut(head_dim).enumerate() {
+                dst.copy_from_slice(
+                    &qkv[(b * tokens + t) * row + 2 * dim + h * head_dim..][..head_dim],
+                );
+            }
+        },
+    );
+    // Queries per tile: as many as keep the tile's output accumulators
+    // (queries x head vectors) and its score tile in 24 of the 32 registers.
+    let queries = MAX_QUERIES / (head_dim / 16);
+    let tiles = tokens.div_ceil(queries);
     let out_ptr = OutPtr(out.as_mut_ptr());
     (0..batch * heads * tiles).into_par_iter().for_each(|task| {
         let (bh, tile) = (task / tiles, task % tiles);
-        let keys_t = &keys_t[bh * head_dim * padded..(bh + 1) * head_dim * padded];
+        let head = HeadData {
+            qkv,
+            keys_t: &keys_t[bh * head_dim * padded..(bh + 1) * head_dim * padded],
+            values: &values[bh * tokens * head_dim..(bh + 1) * tokens * head_dim],
+            bh,
+        };
         // Rebinding captures the whole Send wrapper (edition-2021 disjoint capture).
         #[allow(clippy::redundant_locals)]
         let out_ptr = out_ptr;
         // SAFETY: AVX-512F checked by `handles`; sizes checked above; the
-        // tile writes rows tile*8.. of (b, h) only.
+        // tile writes rows tile*queries.. of (b, h) only.
         unsafe {
             match head_dim / 16 {
-                1 => query_tile::<1>(qkv, keys_t, &shape, bh, tile, out_ptr),
-                2 => query_tile::<2>(qkv, keys_t, &shape, bh, tile, out_ptr),
-                3 => query_tile::<3>(qkv, keys_t, &shape, bh, tile, out_ptr),
-                _ => query_tile::<4>(qkv, keys_t, &shape, bh, tile, out_ptr),
+                1 => query_tile::<1, 24, 1>(&head, &shape, tile, out_ptr),
+                2 => query_tile::<2, 12, 2>(&head, &shape, tile, out_ptr),
+                3 => query_tile::<3, 8, 3>(&head, &shape, tile, out_ptr),
+                _ => query_tile::<4, 6, 4>(&head, &shape, tile, out_ptr),
             }
         }
     });
+}
+
+/// What one (batch, head) task reads.
+struct HeadData<'a> {
+    /// The whole (batch, tokens, 3 * dim) input (queries are read from it).
+    qkv: &'a [f32],
+    /// This head's (head_dim, padded) transposed keys.
+    keys_t: &'a [f32],
+    /// This head's (tokens, head_dim) values.
+    values: &'a [f32],
+    /// batch * heads + head.
+    bh: usize,
 }
 
 /// exp(x) per lane, the polynomial of `cpu_kernels::fast_exp` with 2^n by
@@ -151,19 +186,18 @@ fn exp512(x: __m512) -> __m512 {
     _mm512_scalef_ps(p, n)
 }
 
-/// One tile of up to 8 queries of one (batch, head) against all keys.
+/// One tile of up to `Q` queries of one (batch, head) against all keys;
+/// `DV` = head_dim / 16, `KV` vectors of 16 keys per score tile, with
+/// `Q * DV` and `Q * KV` at most 24 registers.
 ///
 /// # Safety
-/// AVX-512F; `keys_t` is this head's (head_dim, padded) transposed keys;
-/// `qkv` and the output hold `shape`.
+/// AVX-512F; `head` holds `shape`'s sizes for head_dim = 16 * DV.
 #[target_feature(enable = "avx512f")]
 // Register tiles index several arrays in step; ranges read clearer.
 #[allow(clippy::needless_range_loop)]
-unsafe fn query_tile<const DV: usize>(
-    qkv: &[f32],
-    keys_t: &[f32],
+unsafe fn query_tile<const DV: usize, const Q: usize, const KV: usize>(
+    head: &HeadData,
     shape: &Shape,
-    bh: usize,
     tile: usize,
     out: OutPtr,
 ) {
@@ -174,65 +208,68 @@ unsafe fn query_tile<const DV: usize>(
         ..
     } = *shape;
     let (dim, row, padded) = (shape.dim(), shape.row(), shape.padded());
-    let (b, h) = (bh / heads, bh % heads);
-    let t0 = tile * QUERIES;
-    let rows = QUERIES.min(tokens - t0);
+    let tile_keys = KV * 16;
+    let (b, h) = (head.bh / heads, head.bh % heads);
+    let t0 = tile * Q;
+    let rows = Q.min(tokens - t0);
     let scale = 1.0 / (head_dim as f32).sqrt();
     // Scaled queries; rows past the end stay 0 and are not stored.
-    let mut q = [[0f32; MAX_HEAD_DIM]; QUERIES];
+    let mut q = [[0f32; MAX_HEAD_DIM]; Q];
     for (r, q_row) in q.iter_mut().enumerate().take(rows) {
-        let src = &qkv[(b * tokens + t0 + r) * row + h * head_dim..][..head_dim];
+        let src = &head.qkv[(b * tokens + t0 + r) * row + h * head_dim..][..head_dim];
         for (d, &value) in src.iter().enumerate() {
             q_row[d] = value * scale;
         }
     }
-    let mut acc = [[_mm512_setzero_ps(); DV]; QUERIES];
-    let mut max = [f32::NEG_INFINITY; QUERIES];
-    let mut sum = [0f32; QUERIES];
-    let mut probs = [[0f32; KEYS]; QUERIES];
+    let mut acc = [[_mm512_setzero_ps(); DV]; Q];
+    let mut max = [f32::NEG_INFINITY; Q];
+    let mut sum = [0f32; Q];
+    let mut probs = [[0f32; KEYS]; Q];
     let neg_inf = _mm512_set1_ps(f32::NEG_INFINITY);
-    let keys_ptr = keys_t.as_ptr();
+    let keys_ptr = head.keys_t.as_ptr();
+    let values_ptr = head.values.as_ptr();
     for block in (0..tokens).step_by(KEYS) {
         let valid = (tokens - block).min(KEYS);
         let masks: [__mmask16; BLOCK_VECTORS] = std::array::from_fn(|j| {
             let lanes = valid.saturating_sub(j * 16).min(16);
             ((1u32 << lanes) - 1) as __mmask16
         });
-        for sub in (0..valid).step_by(TILE_KEYS) {
-            let mut scores = [[_mm512_setzero_ps(); KEY_VECTORS]; QUERIES];
+        // Per-lane running max of each row's scores in this block, taken
+        // while the scores are in registers (padding keys masked out).
+        let mut block_max = [neg_inf; Q];
+        for sub in (0..valid).step_by(tile_keys) {
+            let mut scores = [[_mm512_setzero_ps(); KV]; Q];
             for d in 0..head_dim {
-                // SAFETY: block + sub + 48 <= padded; d < head_dim.
-                let k: [__m512; KEY_VECTORS] = std::array::from_fn(|j| unsafe {
+                // SAFETY: block + sub + tile_keys <= padded; d < head_dim.
+                let k: [__m512; KV] = std::array::from_fn(|j| unsafe {
                     _mm512_loadu_ps(keys_ptr.add(d * padded + block + sub + j * 16))
                 });
                 for (score_row, q_row) in scores.iter_mut().zip(&q) {
                     let qv = _mm512_set1_ps(q_row[d]);
-                    for j in 0..KEY_VECTORS {
+                    for j in 0..KV {
                         score_row[j] = _mm512_fmadd_ps(k[j], qv, score_row[j]);
                     }
                 }
             }
-            for (p_row, score_row) in probs.iter_mut().zip(&scores) {
-                for j in 0..KEY_VECTORS {
-                    // SAFETY: sub + 48 <= 192 values of the row.
-                    unsafe { _mm512_storeu_ps(p_row.as_mut_ptr().add(sub + j * 16), score_row[j]) };
+            for r in 0..Q {
+                for j in 0..KV {
+                    let lane_mask = masks[(sub / 16) + j];
+                    block_max[r] =
+                        _mm512_mask_max_ps(block_max[r], lane_mask, block_max[r], scores[r][j]);
+                    // SAFETY: sub + tile_keys <= 192 values of the row.
+                    unsafe {
+                        _mm512_storeu_ps(probs[r].as_mut_ptr().add(sub + j * 16), scores[r][j])
+                    };
                 }
             }
         }
         let vectors = valid.div_ceil(16);
-        for r in 0..QUERIES {
+        for r in 0..Q {
             let p_row = probs[r].as_mut_ptr();
-            // SAFETY (loads and stores below): vector j < vectors <= 12 of the 192-value row.
-            let mut block_max = neg_inf;
-            for j in 0..vectors {
-                let s = _mm512_mask_mov_ps(neg_inf, masks[j], unsafe {
-                    _mm512_loadu_ps(p_row.add(j * 16))
-                });
-                block_max = _mm512_max_ps(block_max, s);
-            }
-            let new_max = max[r].max(_mm512_reduce_max_ps(block_max));
+            let new_max = max[r].max(_mm512_reduce_max_ps(block_max[r]));
             let shifted = _mm512_set1_ps(new_max);
             let mut block_sum = _mm512_setzero_ps();
+            // SAFETY (loads and stores): vector j < vectors <= 12 of the 192-value row.
             for j in 0..vectors {
                 let s = unsafe { _mm512_loadu_ps(p_row.add(j * 16)) };
                 let e = _mm512_maskz_mov_ps(masks[j], exp512(_mm512_sub_ps(s, shifted)));
@@ -252,11 +289,8 @@ unsafe fn query_tile<const DV: usize>(
             sum[r] += _mm512_reduce_add_ps(block_sum);
         }
         for key in 0..valid {
-            // SAFETY: token block + key < tokens; v of head h is head_dim values.
-            let v_row = unsafe {
-                qkv.as_ptr()
-                    .add((b * tokens + block + key) * row + 2 * dim + h * head_dim)
-            };
+            // SAFETY: token block + key < tokens; a value row is head_dim values.
+            let v_row = unsafe { values_ptr.add((block + key) * head_dim) };
             let v: [__m512; DV] =
                 std::array::from_fn(|c| unsafe { _mm512_loadu_ps(v_row.add(c * 16)) });
             for (acc_row, p_row) in acc.iter_mut().zip(&probs) {

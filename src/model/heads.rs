@@ -256,13 +256,32 @@ impl DptHead {
         let path = path.ok_or_else(|| candle_core::Error::Msg("DPT has no stages".into()))?;
         let xs = self.head_conv1.forward(&path, mode)?;
         let xs = resize(&xs, self.image_hw.0, self.image_hw.1, mode)?;
-        let xs = self.head_conv2.forward(&xs, mode)?.relu()?;
-        let out = self.head_conv3.forward(&xs, mode)?.permute((0, 2, 3, 1))?;
-        let pointmap = out.narrow(3, 0, 3)?.contiguous()?;
-        // Confidence 1 + exp(x) > 1 (DUSt3R); the clamp keeps it finite.
-        let confidence = (out.narrow(3, 3, 1)?.squeeze(3)?.clamp(-80.0, 80.0)?.exp()? + 1.0)?;
-        Ok((pointmap, confidence))
+        let xs = self.head_conv2.forward(&xs, mode)?;
+        if mode == OpsMode::Fused {
+            // conv3(relu(x)) with the ReLU fused into the conv's input copy,
+            // then points and confidences in one pass.
+            let planes = self.head_conv3.forward_fused(&xs, true, None, mode)?;
+            if let Some(outputs) = super::cpu_kernels::assemble_pointmap(&planes)? {
+                return Ok(outputs);
+            }
+            return split_point_planes(&planes.permute((0, 2, 3, 1))?);
+        }
+        split_point_planes(
+            &self
+                .head_conv3
+                .forward(&xs.relu()?, mode)?
+                .permute((0, 2, 3, 1))?,
+        )
     }
+}
+
+/// The point head's (N, H, W, 4) output -> pointmap (N, H, W, 3) and
+/// confidence (N, H, W).
+fn split_point_planes(out: &Tensor) -> Result<(Tensor, Tensor)> {
+    let pointmap = out.narrow(3, 0, 3)?.contiguous()?;
+    // Confidence 1 + exp(x) > 1 (DUSt3R); the clamp keeps it finite.
+    let confidence = (out.narrow(3, 3, 1)?.squeeze(3)?.clamp(-80.0, 80.0)?.exp()? + 1.0)?;
+    Ok((pointmap, confidence))
 }
 
 /// Raymap head: per-pixel ray directions from each patch token, and one
