@@ -9,6 +9,7 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::linear_kernel::{self, PackedWeight};
 use super::par_buffer::par_zeroed;
 
 /// exp(x) for f32 with relative error ~2e-7 over the clamped range.
@@ -401,6 +402,7 @@ pub fn linear(
     bias: &Tensor,
     residual: Option<&Tensor>,
     apply_gelu: bool,
+    packed: &PackedWeight,
 ) -> Result<Option<Tensor>> {
     let (out_dim, in_dim) = weight.dims2()?;
     let mut dims = x.dims().to_vec();
@@ -427,18 +429,43 @@ pub fn linear(
     if xs.len() != rows * in_dim || ws.len() != out_dim * in_dim || bs.len() != out_dim {
         candle_core::bail!("linear: shapes do not match the weight ({out_dim}, {in_dim})");
     }
+    if let Some(rv) = &rv {
+        if rv.values().len() != rows * out_dim {
+            candle_core::bail!(
+                "linear: residual has {} values, expected {}",
+                rv.values().len(),
+                rows * out_dim
+            );
+        }
+    }
+    #[cfg(target_arch = "x86_64")]
+    if linear_kernel::handles(out_dim) {
+        let out = packed.with(ws, out_dim, in_dim, weight.is_variable(), |packed| {
+            let ops = linear_kernel::LinearOperands {
+                x: xs,
+                packed,
+                bias: bs,
+                residual: rv.as_ref().map(|r| r.values()),
+                rows,
+                in_dim,
+                out_dim,
+            };
+            linear_kernel::linear(&ops, |block| {
+                if apply_gelu {
+                    gelu_in_place(block)
+                }
+            })
+        });
+        drop((xv, wv, bv, rv));
+        return Ok(Some(Tensor::from_vec(out, dims, x.device())?));
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = packed;
     let rows_per_task = (16_384 / out_dim.max(1)).max(1);
     let chunk = rows_per_task * out_dim;
     let mut out = match &rv {
         Some(rv) => {
             let rs = rv.values();
-            if rs.len() != rows * out_dim {
-                candle_core::bail!(
-                    "linear: residual has {} values, expected {}",
-                    rs.len(),
-                    rows * out_dim
-                );
-            }
             par_zeroed(rows * out_dim, chunk, |index, o| {
                 let r = &rs[index * chunk..][..o.len()];
                 for (o_row, r_row) in o.chunks_mut(out_dim).zip(r.chunks(out_dim)) {
@@ -715,25 +742,41 @@ mod tests {
         let softmax = softmax_last_dim(&xs).expect("softmax").expect("cpu");
         let reference = candle_nn::ops::softmax_last_dim(&xs).expect("candle");
         assert!(diff(softmax, reference) < 1e-6);
-        // Linear with residual and GELU, and layer norm, against candle.
-        let w = Tensor::from_vec(
-            (0..5 * 37)
-                .map(|i| ((i * 31) % 17) as f32 / 17.0 - 0.5)
-                .collect::<Vec<f32>>(),
-            (5, 37),
-            &Device::Cpu,
-        )
-        .expect("w");
-        let bias = Tensor::new(&[0.1f32, -0.2, 0.3, 0.0, 1.0], &Device::Cpu).expect("b");
-        let res = Tensor::ones((3, 5), candle_core::DType::F32, &Device::Cpu).expect("res");
-        let got = linear(&xs, &w, &bias, Some(&res), true)
-            .expect("linear")
-            .expect("cpu");
-        let reference = xs
-            .matmul(&w.t().expect("t"))
-            .and_then(|y| y.broadcast_add(&bias)?.add(&res)?.gelu())
-            .expect("reference");
-        assert!(diff(got, reference) < 1e-4);
+        // Linear with residual and GELU, and layer norm, against candle:
+        // 5 outputs take the gemm path, 64 the AVX-512 kernel (where the
+        // CPU has it).
+        for out_dim in [5, 64] {
+            let w = Tensor::from_vec(
+                (0..out_dim * 37)
+                    .map(|i| ((i * 31) % 17) as f32 / 17.0 - 0.5)
+                    .collect::<Vec<f32>>(),
+                (out_dim, 37),
+                &Device::Cpu,
+            )
+            .expect("w");
+            let bias = Tensor::from_vec(
+                (0..out_dim)
+                    .map(|i| 0.1 * (i % 7) as f32 - 0.3)
+                    .collect::<Vec<f32>>(),
+                out_dim,
+                &Device::Cpu,
+            )
+            .expect("b");
+            let res =
+                Tensor::ones((3, out_dim), candle_core::DType::F32, &Device::Cpu).expect("res");
+            let packed = PackedWeight::default();
+            for _ in 0..2 {
+                // The second call reads the cached packed weight.
+                let got = linear(&xs, &w, &bias, Some(&res), true, &packed)
+                    .expect("linear")
+                    .expect("cpu");
+                let reference = xs
+                    .matmul(&w.t().expect("t"))
+                    .and_then(|y| y.broadcast_add(&bias)?.add(&res)?.gelu())
+                    .expect("reference");
+                assert!(diff(got, reference) < 1e-4, "{out_dim} outputs");
+            }
+        }
         let ln_w = Tensor::from_vec(
             (0..37).map(|i| i as f32 / 37.0).collect::<Vec<f32>>(),
             37,

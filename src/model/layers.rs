@@ -6,6 +6,7 @@ use candle_nn::{Init, VarBuilder};
 
 use super::cpu_conv;
 use super::cpu_kernels;
+use super::linear_kernel::PackedWeight;
 use super::ops::{self, count_flops, OpsMode};
 
 /// Standard deviation of linear weights at init (ViT practice).
@@ -24,6 +25,8 @@ fn conv_init(fan_in: usize) -> Init {
 pub struct Linear {
     weight: Tensor,
     bias: Tensor,
+    /// The fused CPU kernel's layout of `weight`, made on first use.
+    packed: PackedWeight,
 }
 
 impl Linear {
@@ -39,7 +42,11 @@ impl Linear {
             Init::Randn { mean: 0.0, stdev },
         )?;
         let bias = vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?;
-        Ok(Self { weight, bias })
+        Ok(Self {
+            weight,
+            bias,
+            packed: PackedWeight::default(),
+        })
     }
 }
 
@@ -54,9 +61,14 @@ impl Linear {
         mode: OpsMode,
     ) -> Result<Tensor> {
         if mode == OpsMode::Fused {
-            if let Some(ys) =
-                cpu_kernels::linear(xs, &self.weight, &self.bias, residual, apply_gelu)?
-            {
+            if let Some(ys) = cpu_kernels::linear(
+                xs,
+                &self.weight,
+                &self.bias,
+                residual,
+                apply_gelu,
+                &self.packed,
+            )? {
                 let (out_dim, in_dim) = self.weight.dims2()?;
                 count_flops(2 * (xs.elem_count() / in_dim.max(1) * in_dim * out_dim) as u64);
                 return Ok(ys);

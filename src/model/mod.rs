@@ -21,6 +21,7 @@ mod flops;
 mod heads;
 mod init;
 mod layers;
+mod linear_kernel;
 mod metadata;
 mod ops;
 mod par_buffer;
