@@ -33,8 +33,7 @@ pub(crate) fn count_flops(flops: u64) {
     FLOPS.with(|c| c.set(c.get() + flops));
 }
 
-/// Reads and resets this thread's FLOP counter (used by tests).
-#[cfg_attr(not(test), allow(dead_code))]
+/// Reads and resets this thread's FLOP counter.
 pub(crate) fn take_flop_count() -> u64 {
     FLOPS.with(|c| c.replace(0))
 }

@@ -15,7 +15,7 @@ use super::encoder::Encoder;
 use super::heads::{DptHead, RaymapHead};
 use super::init::{Record, Recorder, SeededInit, ShapeOnly};
 use super::metadata::{FrameMetadata, MetadataEmbedding};
-use super::ops::OpsMode;
+use super::ops::{count_flops, take_flop_count, OpsMode};
 use super::ModelError;
 
 /// File names of a model directory.
@@ -359,6 +359,14 @@ impl Rig3r {
 
     /// Runs the network on one window.
     pub fn forward(&self, input: &ModelInput) -> Result<Prediction, ModelError> {
+        // On a rayon worker: every parallel kernel then starts on this
+        // thread and only wakes the others, instead of parking the caller
+        // and waking every worker per op (~600 context switches per
+        // 24-frame small forward when called from outside the pool).
+        in_pool(|| self.forward_in_pool(input))
+    }
+
+    fn forward_in_pool(&self, input: &ModelInput) -> Result<Prediction, ModelError> {
         self.validate_input(input)?;
         let mode = self.ops_mode;
         let images = input.images.to_device(&self.device)?.to_dtype(DType::F32)?;
@@ -382,6 +390,10 @@ impl Rig3r {
     /// Seconds spent in each stage of one forward (the same computation as
     /// [`Rig3r::forward`]), for the benchmark's breakdown.
     pub fn forward_stage_seconds(&self, input: &ModelInput) -> Result<StageSeconds, ModelError> {
+        in_pool(|| self.stage_seconds_in_pool(input))
+    }
+
+    fn stage_seconds_in_pool(&self, input: &ModelInput) -> Result<StageSeconds, ModelError> {
         self.validate_input(input)?;
         let mode = self.ops_mode;
         let clock = Instant::now();
@@ -430,4 +442,18 @@ impl Rig3r {
         }
         Ok(count)
     }
+}
+
+/// Runs `f` on a rayon worker (this thread where it is one) and moves the
+/// FLOPs it counted to the calling thread's counter, which is thread-local.
+fn in_pool<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    let (result, flops) = rayon::scope(|_| {
+        let earlier = take_flop_count();
+        let result = f();
+        let counted = take_flop_count();
+        count_flops(earlier);
+        (result, counted)
+    });
+    count_flops(flops);
+    result
 }
