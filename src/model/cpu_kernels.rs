@@ -439,7 +439,7 @@ pub fn linear(
         }
     }
     #[cfg(target_arch = "x86_64")]
-    if linear_kernel::handles(out_dim) {
+    if linear_kernel::handles(in_dim, out_dim) {
         let out = packed.with(ws, out_dim, in_dim, weight.is_variable(), |packed| {
             let ops = linear_kernel::LinearOperands {
                 x: xs,

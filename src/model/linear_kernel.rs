@@ -21,15 +21,24 @@ const COLS: usize = 32;
 /// Row tiles per task: one task's rows are reused across every panel.
 const TILES_PER_TASK: usize = 4;
 
-/// Whether the kernel runs here for this output width.
-pub fn handles(out_dim: usize) -> bool {
+/// Largest k the kernel takes: each tile re-reads its whole (k, 32) panel,
+/// which past ~512 no longer stays in L1, and the gemm crate's k blocking
+/// wins (the large preset's k = 1024 linears ran at 44% of matmul here,
+/// against 56-66% through gemm).
+const MAX_IN_DIM: usize = 512;
+
+/// Whether the kernel runs here for these sizes.
+pub fn handles(in_dim: usize, out_dim: usize) -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        out_dim > 0 && out_dim.is_multiple_of(COLS) && is_x86_feature_detected!("avx512f")
+        in_dim <= MAX_IN_DIM
+            && out_dim > 0
+            && out_dim.is_multiple_of(COLS)
+            && is_x86_feature_detected!("avx512f")
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = out_dim;
+        let _ = (in_dim, out_dim);
         false
     }
 }
@@ -91,11 +100,11 @@ pub struct LinearOperands<'a> {
 
 /// `x W^T + bias (+ residual)` as (rows, out_dim), with `finish` applied
 /// to each task's block of whole output rows while it is in cache (the
-/// MLP's GELU). Call only where [`handles`] is true for `out_dim`.
+/// MLP's GELU). Call only where [`handles`] is true for the sizes.
 #[cfg(target_arch = "x86_64")]
 pub fn linear(ops: &LinearOperands, finish: impl Fn(&mut [f32]) + Sync) -> Vec<f32> {
     assert!(
-        handles(ops.out_dim),
+        handles(ops.in_dim, ops.out_dim),
         "linear kernel called where it does not apply"
     );
     assert_eq!(ops.x.len(), ops.rows * ops.in_dim, "x size");
@@ -229,7 +238,7 @@ mod tests {
     #[cfg(target_arch = "x86_64")]
     #[test]
     fn matches_a_plain_product_with_row_tails_and_residual() {
-        if !handles(32) {
+        if !handles(512, 32) {
             return;
         }
         let value = |i: usize, salt: usize| ((i * 7919 + salt * 104_729) % 97) as f32 / 48.0 - 1.0;
