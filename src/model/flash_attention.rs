@@ -23,6 +23,8 @@ const KEYS: usize = 192;
 const BLOCK_VECTORS: usize = KEYS / 16;
 /// Largest head dimension handled (4 vectors of output per query).
 const MAX_HEAD_DIM: usize = 64;
+/// Keys of the widest score tile (4 vectors, for 64-wide heads).
+const MAX_TILE_KEYS: usize = 64;
 /// Largest query tile (the one for 16-wide heads).
 const MAX_QUERIES: usize = 24;
 
@@ -66,9 +68,11 @@ impl Shape {
     fn row(&self) -> usize {
         3 * self.dim()
     }
-    /// Keys per (batch, head) in the transposed-K buffer, padded to a block.
+    /// Keys per (batch, head) in the transposed-K buffer: a score tile of
+    /// at most 64 keys starts at a multiple of 16 below `tokens`, so the
+    /// tokens rounded up to 16, plus 48, cover the last one.
     fn padded(&self) -> usize {
-        self.tokens.div_ceil(KEYS) * KEYS
+        self.tokens.div_ceil(16) * 16 + MAX_TILE_KEYS - 16
     }
 }
 
@@ -129,28 +133,35 @@ pub fn attention(
     let queries = MAX_QUERIES / (head_dim / 16);
     let tiles = tokens.div_ceil(queries);
     let out_ptr = OutPtr(out.as_mut_ptr());
-    (0..batch * heads * tiles).into_par_iter().for_each(|task| {
-        let (bh, tile) = (task / tiles, task % tiles);
-        let head = HeadData {
-            qkv,
-            keys_t: &keys_t[bh * head_dim * padded..(bh + 1) * head_dim * padded],
-            values: &values[bh * tokens * head_dim..(bh + 1) * tokens * head_dim],
-            bh,
-        };
-        // Rebinding captures the whole Send wrapper (edition-2021 disjoint capture).
-        #[allow(clippy::redundant_locals)]
-        let out_ptr = out_ptr;
-        // SAFETY: AVX-512F checked by `handles`; sizes checked above; the
-        // tile writes rows tile*queries.. of (b, h) only.
-        unsafe {
-            match head_dim / 16 {
-                1 => query_tile::<1, 24, 1>(&head, &shape, tile, out_ptr),
-                2 => query_tile::<2, 12, 2>(&head, &shape, tile, out_ptr),
-                3 => query_tile::<3, 8, 3>(&head, &shape, tile, out_ptr),
-                _ => query_tile::<4, 6, 4>(&head, &shape, tile, out_ptr),
+    // Tiles in runs of at least `min_run` per rayon job: with the encoder's
+    // 64 tokens a tile is ~50k FLOPs, less than a job's scheduling cost.
+    let total = batch * heads * tiles;
+    let min_run = (total / (8 * rayon::current_num_threads())).max(1);
+    (0..total)
+        .into_par_iter()
+        .with_min_len(min_run)
+        .for_each(|task| {
+            let (bh, tile) = (task / tiles, task % tiles);
+            let head = HeadData {
+                qkv,
+                keys_t: &keys_t[bh * head_dim * padded..(bh + 1) * head_dim * padded],
+                values: &values[bh * tokens * head_dim..(bh + 1) * tokens * head_dim],
+                bh,
+            };
+            // Rebinding captures the whole Send wrapper (edition-2021 disjoint capture).
+            #[allow(clippy::redundant_locals)]
+            let out_ptr = out_ptr;
+            // SAFETY: AVX-512F checked by `handles`; sizes checked above; the
+            // tile writes rows tile*queries.. of (b, h) only.
+            unsafe {
+                match head_dim / 16 {
+                    1 => query_tile::<1, 24, 1>(&head, &shape, tile, out_ptr),
+                    2 => query_tile::<2, 12, 2>(&head, &shape, tile, out_ptr),
+                    3 => query_tile::<3, 8, 3>(&head, &shape, tile, out_ptr),
+                    _ => query_tile::<4, 6, 4>(&head, &shape, tile, out_ptr),
+                }
             }
-        }
-    });
+        });
 }
 
 /// What one (batch, head) task reads.
@@ -240,7 +251,7 @@ unsafe fn query_tile<const DV: usize, const Q: usize, const KV: usize>(
         for sub in (0..valid).step_by(tile_keys) {
             let mut scores = [[_mm512_setzero_ps(); KV]; Q];
             for d in 0..head_dim {
-                // SAFETY: block + sub + tile_keys <= padded; d < head_dim.
+                // SAFETY: block + sub + tile_keys <= padded (see Shape::padded); d < head_dim.
                 let k: [__m512; KV] = std::array::from_fn(|j| unsafe {
                     _mm512_loadu_ps(keys_ptr.add(d * padded + block + sub + j * 16))
                 });
@@ -264,9 +275,29 @@ unsafe fn query_tile<const DV: usize, const Q: usize, const KV: usize>(
             }
         }
         let vectors = valid.div_ceil(16);
+        // Each row's new running max, and the factors exp(old - new) that
+        // rescale its sum and output, 16 rows per vector exp (a scalar expf
+        // per row and block was ~30% of a tile's time at 64 tokens).
+        // Rounded up to whole vectors.
+        let mut new_max = [0f32; 32];
+        let mut old_max = [0f32; 32];
+        for r in 0..Q {
+            new_max[r] = max[r].max(_mm512_reduce_max_ps(block_max[r]));
+            old_max[r] = max[r];
+        }
+        let mut alpha = [0f32; 32];
+        for first in (0..Q).step_by(16) {
+            // exp(-inf) on the first block is exp512's clamp, ~1e-38: it
+            // multiplies a zero sum and zero outputs.
+            let factors = exp512(_mm512_sub_ps(
+                _mm512_loadu_ps(old_max.as_ptr().add(first)),
+                _mm512_loadu_ps(new_max.as_ptr().add(first)),
+            ));
+            _mm512_storeu_ps(alpha.as_mut_ptr().add(first), factors);
+        }
         for r in 0..Q {
             let p_row = probs[r].as_mut_ptr();
-            let new_max = max[r].max(_mm512_reduce_max_ps(block_max[r]));
+            let new_max = new_max[r];
             let shifted = _mm512_set1_ps(new_max);
             let mut block_sum = _mm512_setzero_ps();
             // SAFETY (loads and stores): vector j < vectors <= 12 of the 192-value row.
@@ -277,10 +308,8 @@ unsafe fn query_tile<const DV: usize, const Q: usize, const KV: usize>(
                 block_sum = _mm512_add_ps(block_sum, e);
             }
             if new_max > max[r] {
-                // exp(-inf) = 0 on the first block: acc and sum are 0 then.
-                let alpha = (max[r] - new_max).exp();
-                sum[r] *= alpha;
-                let a = _mm512_set1_ps(alpha);
+                sum[r] *= alpha[r];
+                let a = _mm512_set1_ps(alpha[r]);
                 for c in 0..DV {
                     acc[r][c] = _mm512_mul_ps(acc[r][c], a);
                 }
