@@ -57,6 +57,10 @@ pub struct BenchRow {
     pub stage_flops: FlopCount,
     /// Median seconds of each stage over the timed passes.
     pub stage_seconds: StageSeconds,
+    /// Median over the timed passes of each pass's GFLOP/s divided by the
+    /// matmul rate measured just before it: on a shared machine whose
+    /// speed drifts within a run, this ratio compares like with like.
+    pub paired_ratio: f64,
 }
 
 /// Benchmark results; `Display` prints a table.
@@ -127,6 +131,7 @@ fn bench_model(
     cfg: &ModelConfig,
     frames: usize,
     repeats: usize,
+    matmul_size: usize,
     device: &Device,
 ) -> Result<BenchRow, ModelError> {
     let params = Rig3r::param_count(cfg)?.total;
@@ -141,13 +146,23 @@ fn bench_model(
         Ok(elapsed)
     };
     run()?;
-    let mut times = (0..repeats.max(1))
-        .map(|_| run())
-        .collect::<Result<Vec<_>, _>>()?;
-    times.sort_by(f64::total_cmp);
-    let median_s = times[times.len() / 2];
     let stage_flops = flops_per_forward(cfg, frames);
     let flops = stage_flops.total();
+    // Each pass right after a short matmul measurement, for the paired ratio.
+    let passes = (0..repeats.max(1))
+        .map(|_| {
+            let rate = matmul_gflops(device, matmul_size, 2)?;
+            Ok((run()?, rate))
+        })
+        .collect::<Result<Vec<_>, ModelError>>()?;
+    let mut ratios: Vec<f64> = passes
+        .iter()
+        .map(|&(seconds, rate)| flops as f64 / seconds / 1e9 / rate)
+        .collect();
+    ratios.sort_by(f64::total_cmp);
+    let mut times: Vec<f64> = passes.iter().map(|&(seconds, _)| seconds).collect();
+    times.sort_by(f64::total_cmp);
+    let median_s = times[times.len() / 2];
     // Stage breakdown from separate passes, so the timed passes above stay
     // free of the extra clock reads.
     let stages = (0..repeats.max(1))
@@ -176,6 +191,7 @@ fn bench_model(
         best_gflops: flops as f64 / times[0] / 1e9,
         stage_flops,
         stage_seconds,
+        paired_ratio: ratios[ratios.len() / 2],
     })
 }
 
@@ -191,6 +207,7 @@ pub fn bench_forward(options: &BenchOptions, device: &Device) -> Result<BenchRep
         &ModelConfig::small(),
         options.small_frames,
         options.repeats,
+        options.matmul_size,
         device,
     )?];
     if let Some(frames) = options.large_frames {
@@ -201,6 +218,7 @@ pub fn bench_forward(options: &BenchOptions, device: &Device) -> Result<BenchRep
             &ModelConfig::large(),
             frames,
             repeats,
+            options.matmul_size,
             device,
         )?);
     }
@@ -255,6 +273,15 @@ impl fmt::Display for BenchReport {
                 row.best_gflops,
                 100.0 * row.gflops / self.matmul_gflops,
                 100.0 * row.best_gflops / self.matmul_gflops
+            )?;
+        }
+        for row in &self.rows {
+            writeln!(
+                f,
+                "{} {} frames: median of per-pass ratios (each pass against the matmul rate measured just before it): {:.0}%",
+                row.preset,
+                row.frames,
+                100.0 * row.paired_ratio
             )?;
         }
         for row in &self.rows {

@@ -413,20 +413,27 @@ fn varmap_copy_builds_the_same_model() {
     assert!(diff < 1e-4, "max difference {diff}");
 }
 
-/// Forward benchmark of the small preset (24 frames); run in release:
-/// `cargo test --release --lib model::tests::bench_small_forward -- --ignored --nocapture`
-/// (set RIG3R_BENCH_LARGE_FRAMES=2 to include the large preset).
 #[test]
-#[ignore]
-fn bench_small_forward() {
-    tune_allocator();
-    let large_frames = std::env::var("RIG3R_BENCH_LARGE_FRAMES")
-        .ok()
-        .and_then(|v| v.parse().ok());
+fn bench_reports_rates_and_ratios() {
+    // A quick run of the `bench model` machinery (the real figures come
+    // from `rig3r bench model` in release).
     let options = BenchOptions {
-        large_frames,
-        ..BenchOptions::default()
+        small_frames: 2,
+        large_frames: None,
+        repeats: 3,
+        matmul_size: 128,
     };
     let report = bench_forward(&options, &Device::Cpu).expect("bench");
-    println!("{report}");
+    assert_eq!(report.rows.len(), 1);
+    let row = &report.rows[0];
+    assert_eq!((row.preset.as_str(), row.frames), ("small", 2));
+    assert_eq!(row.flops, flops_per_forward(&ModelConfig::small(), 2).total());
+    assert!(report.matmul_gflops > 0.0 && report.matmul_gflops.is_finite());
+    assert!(row.min_s > 0.0 && row.min_s <= row.median_s);
+    assert!(row.best_gflops >= row.gflops && row.gflops > 0.0);
+    assert!(row.paired_ratio > 0.0 && row.paired_ratio.is_finite());
+    let stages = &row.stage_seconds;
+    assert!(stages.encoder > 0.0 && stages.decoder > 0.0 && stages.point_head > 0.0);
+    let text = report.to_string();
+    assert!(text.contains("f32 matmul 128x128") && text.contains("per-pass ratios"), "{text}");
 }
