@@ -427,7 +427,10 @@ fn bench_reports_rates_and_ratios() {
     assert_eq!(report.rows.len(), 1);
     let row = &report.rows[0];
     assert_eq!((row.preset.as_str(), row.frames), ("small", 2));
-    assert_eq!(row.flops, flops_per_forward(&ModelConfig::small(), 2).total());
+    assert_eq!(
+        row.flops,
+        flops_per_forward(&ModelConfig::small(), 2).total()
+    );
     assert!(report.matmul_gflops > 0.0 && report.matmul_gflops.is_finite());
     assert!(row.min_s > 0.0 && row.min_s <= row.median_s);
     assert!(row.best_gflops >= row.gflops && row.gflops > 0.0);
@@ -435,5 +438,8 @@ fn bench_reports_rates_and_ratios() {
     let stages = &row.stage_seconds;
     assert!(stages.encoder > 0.0 && stages.decoder > 0.0 && stages.point_head > 0.0);
     let text = report.to_string();
-    assert!(text.contains("f32 matmul 128x128") && text.contains("per-pass ratios"), "{text}");
+    assert!(
+        text.contains("f32 matmul 128x128") && text.contains("per-pass ratios"),
+        "{text}"
+    );
 }

@@ -31,12 +31,11 @@ pub fn pack_weight(weight: &[f32], c_in: usize, c_out: usize, taps: usize) -> Ve
     packed
 }
 
-/// One oc block's problem: kernel size, output channels in the block
-/// (<= 8), input channels, output size.
+/// One frame's problem: kernel size, channels, output size.
 pub struct Shape {
     pub kernel: usize,
-    pub lanes: usize,
     pub c_in: usize,
+    pub c_out: usize,
     pub h: usize,
     pub w: usize,
 }
@@ -49,23 +48,29 @@ struct Segment {
     mask: __mmask16,
 }
 
-/// The output channels of one oc block of one frame. `padded` is
-/// (C_in, h+k-1, w+k-1) channel-major; `out` and `residual` hold the
-/// block's `lanes` planes of h*w values.
+/// Output channel blocks `blocks` (of 8 channels) of one frame. `padded` is
+/// (C_in, h+k-1, w+k-1) channel-major, `packed` every block's weights from
+/// [`pack_weight`], `bias` C_out values; `out` and `residual` hold the
+/// planes of the blocks' channels, from channel `blocks.start * 8` on.
+/// Every block of one tile of pixels runs before the next tile, so the
+/// tile's input rows are read from L1 by all but the first block (block
+/// by block, a 32-channel 32x32 input was streamed from L2 once per block).
 ///
 /// # Safety
-/// The CPU must have AVX-512F; slices must have the sizes above and
-/// `packed_block` C_in*k*k*8 values.
+/// The CPU must have AVX-512F; slices must have the sizes above.
 #[target_feature(enable = "avx512f")]
-pub unsafe fn conv_block(
+pub unsafe fn conv_blocks(
     padded: &[f32],
-    packed_block: &[f32],
+    packed: &[f32],
     bias: &[f32],
     shape: &Shape,
+    blocks: std::ops::Range<usize>,
     residual: Option<&[f32]>,
     out: &mut [f32],
 ) {
     let (h, w) = (shape.h, shape.w);
+    let pixels = h * w;
+    let block_weights = shape.c_in * shape.kernel * shape.kernel * OC_BLOCK;
     let segments: Vec<Segment> = (0..h)
         .flat_map(|y| {
             (0..w).step_by(16).map(move |x0| Segment {
@@ -75,24 +80,67 @@ pub unsafe fn conv_block(
             })
         })
         .collect();
+    // One block's slices: its weights, biases, lane count and the offset of
+    // its first plane in `out` / `residual`.
+    let block_operands = |block: usize| {
+        let first = block * OC_BLOCK;
+        let lanes = (shape.c_out - first).min(OC_BLOCK);
+        (
+            &packed[block * block_weights..(block + 1) * block_weights],
+            &bias[first..first + lanes],
+            lanes,
+            (block - blocks.start) * OC_BLOCK * pixels,
+        )
+    };
     let mut chunks = segments.chunks_exact(SEGMENTS);
     for chunk in &mut chunks {
-        // SAFETY: forwarded from the caller.
-        unsafe { tile::<SEGMENTS>(padded, packed_block, bias, shape, chunk, residual, out) };
+        for block in blocks.clone() {
+            let (weights, bias, lanes, at) = block_operands(block);
+            // SAFETY: forwarded from the caller.
+            unsafe {
+                tile::<SEGMENTS>(
+                    padded,
+                    weights,
+                    bias,
+                    lanes,
+                    shape,
+                    chunk,
+                    residual.map(|r| &r[at..]),
+                    &mut out[at..],
+                )
+            };
+        }
     }
     for segment in chunks.remainder() {
         let one = std::slice::from_ref(segment);
-        // SAFETY: forwarded from the caller.
-        unsafe { tile::<1>(padded, packed_block, bias, shape, one, residual, out) };
+        for block in blocks.clone() {
+            let (weights, bias, lanes, at) = block_operands(block);
+            // SAFETY: forwarded from the caller.
+            unsafe {
+                tile::<1>(
+                    padded,
+                    weights,
+                    bias,
+                    lanes,
+                    shape,
+                    one,
+                    residual.map(|r| &r[at..]),
+                    &mut out[at..],
+                )
+            };
+        }
     }
 }
 
 #[target_feature(enable = "avx512f")]
 #[inline]
+// The tile's operands are separate slices the kernel reads in step.
+#[allow(clippy::too_many_arguments)]
 unsafe fn tile<const S: usize>(
     padded: &[f32],
     packed_block: &[f32],
     bias: &[f32],
+    lanes: usize,
     shape: &Shape,
     segments: &[Segment],
     residual: Option<&[f32]>,
@@ -135,7 +183,7 @@ unsafe fn tile<const S: usize>(
         }
     }
     let pixels = h * w;
-    for (o, row) in acc.iter().enumerate().take(shape.lanes) {
+    for (o, row) in acc.iter().enumerate().take(lanes) {
         let b = _mm512_set1_ps(bias[o]);
         for s in 0..S {
             let at = o * pixels + segments[s].y * w + segments[s].x0;

@@ -352,41 +352,28 @@ fn conv_frames(
             None => vec![0.0; c_out],
         };
         let block_len = direct::OC_BLOCK * h * w;
-        let block_weights = c_in * taps * direct::OC_BLOCK;
-        // One oc block of one frame; `frame` indexes input and residual.
-        let block = |frame: usize, padded: &[f32], index: usize, o: &mut [f32]| {
-            let first = index * direct::OC_BLOCK;
-            let lanes = (c_out - first).min(direct::OC_BLOCK);
-            let planes =
-                frame * frame_out + first * h * w..frame * frame_out + (first + lanes) * h * w;
+        let blocks = c_out.div_ceil(direct::OC_BLOCK);
+        let shape = direct::Shape {
+            kernel: ops.kernel,
+            c_in,
+            c_out,
+            h,
+            w,
+        };
+        // Blocks `range` of one frame; `frame` indexes input and residual.
+        let run = |frame: usize, padded: &[f32], range: std::ops::Range<usize>, o: &mut [f32]| {
+            let planes = frame * frame_out + range.start * block_len
+                ..frame * frame_out + (range.end * block_len).min(frame_out);
             let residual = ops.residual.map(|r| &r[planes]);
-            let shape = direct::Shape {
-                kernel: ops.kernel,
-                lanes,
-                c_in,
-                h,
-                w,
-            };
             // SAFETY: AVX-512F checked above; `padded` is (c_in, h+k-1,
-            // w+k-1), the packed block c_in*k*k*8 values, `o` and `residual`
-            // `lanes` planes of h*w.
-            unsafe {
-                direct::conv_block(
-                    padded,
-                    &packed[index * block_weights..(index + 1) * block_weights],
-                    &bias[first..first + lanes],
-                    &shape,
-                    residual,
-                    o,
-                )
-            };
+            // w+k-1), `packed` every block's c_in*k*k*8 weights, `bias`
+            // c_out values, `o` and `residual` the planes of `range`.
+            unsafe { direct::conv_blocks(padded, &packed, &bias, &shape, range, residual, o) };
         };
         if parallel_frames {
             return par_zeroed(n * frame_out, frame_out, |frame, o| {
                 let padded = prepared(&input[frame * frame_in..(frame + 1) * frame_in]);
-                for (index, o) in o.chunks_mut(block_len).enumerate() {
-                    block(frame, &padded, index, o);
-                }
+                run(frame, &padded, 0..blocks, o);
             });
         }
         // Few frames: each frame's oc blocks across the threads.
@@ -399,7 +386,7 @@ fn conv_frames(
             let padded = prepared(i);
             o.par_chunks_mut(block_len)
                 .enumerate()
-                .for_each(|(index, o)| block(frame, &padded, index, o));
+                .for_each(|(index, o)| run(frame, &padded, index..index + 1, o));
         }
         return out;
     }
