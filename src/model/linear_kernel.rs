@@ -12,7 +12,7 @@
 use std::arch::x86_64::*;
 use std::sync::OnceLock;
 
-use super::par_buffer::par_zeroed;
+use super::par_buffer::{par_written, par_zeroed};
 
 /// Rows per register tile.
 const ROWS: usize = 12;
@@ -118,26 +118,27 @@ pub fn linear(ops: &LinearOperands, finish: impl Fn(&mut [f32]) + Sync) -> Vec<f
         assert_eq!(r.len(), ops.rows * ops.out_dim, "residual size");
     }
     let task_rows = ROWS * TILES_PER_TASK;
-    par_zeroed(
-        ops.rows * ops.out_dim,
-        task_rows * ops.out_dim,
-        |task, out| {
-            let first = task * task_rows;
-            let rows = out.len() / ops.out_dim;
-            // SAFETY: AVX-512F checked by `handles`; sizes checked above.
-            unsafe { task_rows_avx512(ops, first, rows, out) };
-            finish(out);
-        },
-    )
+    let fill = |task: usize, out: *mut f32, len: usize| {
+        let first = task * task_rows;
+        let rows = len / ops.out_dim;
+        // SAFETY: AVX-512F checked by `handles`; sizes checked above; `out`
+        // is this task's rows x out_dim.
+        unsafe { task_rows_avx512(ops, first, rows, out) };
+        // SAFETY: every value was stored just above.
+        finish(unsafe { std::slice::from_raw_parts_mut(out, len) });
+    };
+    // SAFETY: `fill` stores every value of its rows.
+    unsafe { par_written(ops.rows * ops.out_dim, task_rows * ops.out_dim, fill) }
 }
 
-/// Rows `first..first + rows` (at most 4 tiles) into `out`.
+/// Rows `first..first + rows` (at most 4 tiles) into `out`, every value
+/// of its rows x out_dim stored.
 ///
 /// # Safety
-/// AVX-512F; `ops` sizes consistent; `out` is rows x out_dim.
+/// AVX-512F; `ops` sizes consistent; `out` points to rows x out_dim values.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
-unsafe fn task_rows_avx512(ops: &LinearOperands, first: usize, rows: usize, out: &mut [f32]) {
+unsafe fn task_rows_avx512(ops: &LinearOperands, first: usize, rows: usize, out: *mut f32) {
     let in_dim = ops.in_dim;
     // A short last tile reads its rows from a zero-padded copy, so the
     // register tile always has 12 rows; only the real rows are stored.
@@ -182,7 +183,7 @@ unsafe fn task_rows_avx512(ops: &LinearOperands, first: usize, rows: usize, out:
                     values[0] = _mm512_add_ps(values[0], _mm512_loadu_ps(src));
                     values[1] = _mm512_add_ps(values[1], _mm512_loadu_ps(src.add(16)));
                 }
-                let dst = out.as_mut_ptr().add(at);
+                let dst = out.add(at);
                 _mm512_storeu_ps(dst, values[0]);
                 _mm512_storeu_ps(dst.add(16), values[1]);
             }

@@ -27,6 +27,32 @@ pub fn par_zeroed(len: usize, chunk: usize, fill: impl Fn(usize, &mut [f32]) + S
     out
 }
 
+/// `len` values made by `fill(i, chunk_ptr, chunk_len)` for chunk `i` (of
+/// `chunk` values, the last may be shorter), chunks in parallel, without
+/// zeroing first: for kernels that store every value of their output
+/// (zeroing 60-80 MB of outputs per small forward that the kernels then
+/// overwrote was ~5% of the samples).
+///
+/// # Safety
+/// `fill` must write every one of the `chunk_len` values at `chunk_ptr`
+/// (and nothing outside them) before it returns.
+pub unsafe fn par_written(
+    len: usize,
+    chunk: usize,
+    fill: impl Fn(usize, *mut f32, usize) + Sync,
+) -> Vec<f32> {
+    let mut out: Vec<f32> = Vec::with_capacity(len);
+    if len > 0 {
+        out.spare_capacity_mut()[..len]
+            .par_chunks_mut(chunk.max(1))
+            .enumerate()
+            .for_each(|(index, slots)| fill(index, slots.as_mut_ptr().cast::<f32>(), slots.len()));
+    }
+    // SAFETY: the chunks cover 0..len and the caller's `fill` wrote each.
+    unsafe { out.set_len(len) };
+    out
+}
+
 /// Writes 0 to every slot and returns them as initialized values.
 fn zeroed(slots: &mut [MaybeUninit<f32>]) -> &mut [f32] {
     for slot in slots.iter_mut() {
@@ -50,6 +76,19 @@ mod tests {
                 *v += (index * 4 + offset) as f32;
             }
         });
+        assert_eq!(out, (0..10).map(|i| i as f32).collect::<Vec<_>>());
+    }
+
+    #[test]
+    fn written_chunks_cover_the_buffer() {
+        // SAFETY: the closure writes every value of its chunk.
+        let out = unsafe {
+            par_written(10, 4, |index, ptr, len| {
+                for offset in 0..len {
+                    ptr.add(offset).write((index * 4 + offset) as f32);
+                }
+            })
+        };
         assert_eq!(out, (0..10).map(|i| i as f32).collect::<Vec<_>>());
     }
 

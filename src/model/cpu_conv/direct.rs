@@ -50,14 +50,15 @@ struct Segment {
 
 /// Output channel blocks `blocks` (of 8 channels) of one frame. `padded` is
 /// (C_in, h+k-1, w+k-1) channel-major, `packed` every block's weights from
-/// [`pack_weight`], `bias` C_out values; `out` and `residual` hold the
-/// planes of the blocks' channels, from channel `blocks.start * 8` on.
+/// [`pack_weight`], `bias` C_out values; `out` (written, never read) and
+/// `residual` hold the planes of the blocks' channels, from channel
+/// `blocks.start * 8` on; every value of those planes is stored.
 /// Every block of one tile of pixels runs before the next tile, so the
 /// tile's input rows are read from L1 by all but the first block (block
 /// by block, a 32-channel 32x32 input was streamed from L2 once per block).
 ///
 /// # Safety
-/// The CPU must have AVX-512F; slices must have the sizes above.
+/// The CPU must have AVX-512F; slices and `out` must have the sizes above.
 #[target_feature(enable = "avx512f")]
 pub unsafe fn conv_blocks(
     padded: &[f32],
@@ -66,7 +67,7 @@ pub unsafe fn conv_blocks(
     shape: &Shape,
     blocks: std::ops::Range<usize>,
     residual: Option<&[f32]>,
-    out: &mut [f32],
+    out: *mut f32,
 ) {
     let (h, w) = (shape.h, shape.w);
     let pixels = h * w;
@@ -106,7 +107,7 @@ pub unsafe fn conv_blocks(
                     shape,
                     chunk,
                     residual.map(|r| &r[at..]),
-                    &mut out[at..],
+                    out.add(at),
                 )
             };
         }
@@ -125,7 +126,7 @@ pub unsafe fn conv_blocks(
                     shape,
                     one,
                     residual.map(|r| &r[at..]),
-                    &mut out[at..],
+                    out.add(at),
                 )
             };
         }
@@ -144,7 +145,7 @@ unsafe fn tile<const S: usize>(
     shape: &Shape,
     segments: &[Segment],
     residual: Option<&[f32]>,
-    out: &mut [f32],
+    out: *mut f32,
 ) {
     let (k, h, w) = (shape.kernel, shape.h, shape.w);
     let wp = w + k - 1;
@@ -194,7 +195,7 @@ unsafe fn tile<const S: usize>(
                 value = _mm512_add_ps(value, skip);
             }
             // SAFETY: as above, for `out`.
-            unsafe { _mm512_mask_storeu_ps(out.as_mut_ptr().add(at), mask[s], value) };
+            unsafe { _mm512_mask_storeu_ps(out.add(at), mask[s], value) };
         }
     }
 }

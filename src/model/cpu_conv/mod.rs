@@ -13,7 +13,7 @@ use candle_core::{DType, Device, Result, Storage, Tensor};
 use gemm::Parallelism;
 use rayon::prelude::*;
 
-use super::par_buffer::par_zeroed;
+use super::par_buffer::{par_written, par_zeroed};
 
 #[cfg(target_arch = "x86_64")]
 mod direct;
@@ -125,23 +125,35 @@ unsafe fn gemm_f32(
 
 /// One frame's (C_in, h, w) planes zero-padded by `pad` pixels, channel-major,
 /// so each row is one memcpy; `relu` applies ReLU on the way (fused: the
-/// DPT's residual units convolve relu(x)).
+/// DPT's residual units convolve relu(x)). Built by appending, so each
+/// value is written once (zeroing the whole buffer first, then copying the
+/// interior, was a second pass over it).
 fn pad_frame(input: &[f32], c_in: usize, h: usize, w: usize, pad: usize, relu: bool) -> Vec<f32> {
     let (hp, wp) = (h + 2 * pad, w + 2 * pad);
-    let plane = hp * wp;
-    let mut padded = vec![0f32; plane * c_in];
+    if h == 0 || w == 0 {
+        return vec![0f32; hp * wp * c_in];
+    }
+    let mut padded = Vec::with_capacity(hp * wp * c_in);
+    let border = vec![0f32; pad * wp + pad];
     for c in 0..c_in {
         let src = &input[c * h * w..(c + 1) * h * w];
-        let dst = &mut padded[c * plane..(c + 1) * plane];
-        for y in 0..h {
-            let at = (y + pad) * wp + pad;
-            let row = &mut dst[at..at + w];
-            row.copy_from_slice(&src[y * w..(y + 1) * w]);
+        // Top rows and the first row's left edge.
+        padded.extend_from_slice(&border);
+        for (y, row) in src.chunks_exact(w).enumerate() {
+            if y > 0 {
+                // Right edge of the previous row, left edge of this one.
+                padded.extend_from_slice(&border[..2 * pad]);
+            }
             if relu {
-                row.iter_mut().for_each(|v| *v = v.max(0.0));
+                padded.extend(row.iter().map(|v| v.max(0.0)));
+            } else {
+                padded.extend_from_slice(row);
             }
         }
+        // Last row's right edge and the bottom rows.
+        padded.extend_from_slice(&border);
     }
+    debug_assert_eq!(padded.len(), hp * wp * c_in);
     padded
 }
 
@@ -360,8 +372,9 @@ fn conv_frames(
             h,
             w,
         };
-        // Blocks `range` of one frame; `frame` indexes input and residual.
-        let run = |frame: usize, padded: &[f32], range: std::ops::Range<usize>, o: &mut [f32]| {
+        // Blocks `range` of one frame into `o`, the planes of `range`;
+        // `frame` indexes input and residual.
+        let run = |frame: usize, padded: &[f32], range: std::ops::Range<usize>, o: *mut f32| {
             let planes = frame * frame_out + range.start * block_len
                 ..frame * frame_out + (range.end * block_len).min(frame_out);
             let residual = ops.residual.map(|r| &r[planes]);
@@ -371,10 +384,14 @@ fn conv_frames(
             unsafe { direct::conv_blocks(padded, &packed, &bias, &shape, range, residual, o) };
         };
         if parallel_frames {
-            return par_zeroed(n * frame_out, frame_out, |frame, o| {
-                let padded = prepared(&input[frame * frame_in..(frame + 1) * frame_in]);
-                run(frame, &padded, 0..blocks, o);
-            });
+            // SAFETY: conv_blocks stores every value of the frame's planes.
+            return unsafe {
+                par_written(n * frame_out, frame_out, |frame, o, len| {
+                    debug_assert_eq!(len, frame_out);
+                    let padded = prepared(&input[frame * frame_in..(frame + 1) * frame_in]);
+                    run(frame, &padded, 0..blocks, o);
+                })
+            };
         }
         // Few frames: each frame's oc blocks across the threads.
         let mut out = vec![0f32; n * frame_out];
@@ -386,7 +403,7 @@ fn conv_frames(
             let padded = prepared(i);
             o.par_chunks_mut(block_len)
                 .enumerate()
-                .for_each(|(index, o)| run(frame, &padded, index..index + 1, o));
+                .for_each(|(index, o)| run(frame, &padded, index..index + 1, o.as_mut_ptr()));
         }
         return out;
     }
