@@ -29,8 +29,9 @@ const MAX_TILE_KEYS: usize = 64;
 const MAX_QUERIES: usize = 24;
 
 /// Fewest tokens for which the kernel beats the gemm path: with the
-/// encoder's 64 tokens per frame the transposed-K copy and the 192-key block
-/// cost more than they save (0.92 vs 0.57 ms per layer, 24 frames).
+/// encoder's 64 tokens per frame the K and V copies and the per-tile setup
+/// cost more than they save (0.60-0.82 vs 0.44-0.59 ms per layer, 24
+/// frames, best of 40).
 const MIN_TOKENS: usize = 256;
 
 /// Whether the kernel beats the gemm path at this token count.
