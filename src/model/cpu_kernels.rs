@@ -587,6 +587,29 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resu
     Ok(Some(Tensor::from_vec(out, xs.dims(), xs.device())?))
 }
 
+/// Mean over the token axis of (N, P, C) -> (N, C). candle's reduce over
+/// a middle axis took ~0.7 ms per raymap head on (24, 64, 128). `None`
+/// where the CPU kernel does not apply.
+pub fn mean_tokens(tokens: &Tensor) -> Result<Option<Tensor>> {
+    let (n, p, c) = tokens.dims3()?;
+    let tokens = tokens.contiguous()?;
+    let Some(view) = cpu_view(&tokens) else {
+        return Ok(None);
+    };
+    let values = view.values();
+    let scale = 1.0 / p.max(1) as f32;
+    let means = par_zeroed(n * c, c.max(1), |frame, mean| {
+        for token in values[frame * p * c..(frame + 1) * p * c].chunks_exact(c) {
+            for (m, &v) in mean.iter_mut().zip(token) {
+                *m += v;
+            }
+        }
+        mean.iter_mut().for_each(|m| *m *= scale);
+    });
+    drop(view);
+    Ok(Some(Tensor::from_vec(means, (n, c), tokens.device())?))
+}
+
 /// Point head output in one pass: the final conv's (N, 4, H, W) planes ->
 /// pointmap (N, H, W, 3) and confidence (N, H, W) = 1 + exp(clamp(x, ±80)),
 /// the same as permute + narrow + contiguous + clamp + exp + add, which as
@@ -727,6 +750,21 @@ mod tests {
                 "({batch}, {tokens}, {heads}, {head_dim}): {diff}"
             );
         }
+    }
+
+    #[test]
+    fn mean_tokens_matches_candle() {
+        let values: Vec<f32> = (0..3 * 5 * 7)
+            .map(|i| ((i * 7919) % 113) as f32 / 9.0 - 6.0)
+            .collect();
+        let tokens = Tensor::from_vec(values, (3, 5, 7), &Device::Cpu).expect("tokens");
+        let ours = mean_tokens(&tokens).expect("mean").expect("cpu");
+        let reference = tokens.mean(1).expect("candle");
+        assert_eq!(ours.dims(), &[3, 7]);
+        let diff = (ours - reference)
+            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
+            .expect("diff");
+        assert!(diff < 1e-5, "{diff}");
     }
 
     #[test]

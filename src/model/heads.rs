@@ -311,7 +311,15 @@ impl RaymapHead {
         let (rows, cols) = self.grid;
         let p = self.patch;
         let rays = self.rays.forward(tokens, mode)?;
-        let center = self.center.forward(&tokens.mean(1)?, mode)?;
+        let pooled = match mode {
+            OpsMode::Fused => super::cpu_kernels::mean_tokens(tokens)?,
+            OpsMode::Differentiable => None,
+        };
+        let pooled = match pooled {
+            Some(pooled) => pooled,
+            None => tokens.mean(1)?,
+        };
+        let center = self.center.forward(&pooled, mode)?;
         if mode == OpsMode::Fused {
             if let Some(raymap) = super::cpu_kernels::assemble_raymap(&rays, &center, self.grid, p)?
             {
