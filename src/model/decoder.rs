@@ -1,7 +1,7 @@
 //! Transformer decoder with joint self-attention over the tokens of all
 //! frames of the window (paper §3.3).
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::config::ModelConfig;
@@ -50,7 +50,7 @@ impl Decoder {
     pub fn forward(&self, tokens: &Tensor, mode: OpsMode) -> Result<DecoderOutput> {
         let (frames, patches, _) = tokens.dims3()?;
         // One sequence of all frames' tokens: joint attention across the window.
-        let mut xs = self.embed.forward(tokens)?;
+        let mut xs = self.embed.forward_with(tokens, None, false, mode)?;
         let dec_dim = xs.dim(2)?;
         xs = xs.reshape((1, frames * patches, dec_dim))?;
         let mut hook_outputs: Vec<Option<Tensor>> = vec![None; self.hooks.len()];

@@ -4,7 +4,9 @@ use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use super::config::ModelConfig;
+use super::cpu_kernels;
 use super::layers::LayerNorm;
+use super::linear_kernel::PackedWeight;
 use super::ops::{count_flops, OpsMode};
 use super::transformer::{sincos_2d, Block};
 
@@ -15,6 +17,8 @@ pub struct PatchEmbed {
     weight: Tensor,
     bias: Tensor,
     patch: usize,
+    /// The fused CPU kernel's layout of the (dim, C*p*p) weight.
+    packed: PackedWeight,
 }
 
 impl PatchEmbed {
@@ -33,11 +37,13 @@ impl PatchEmbed {
             weight,
             bias,
             patch: p,
+            packed: PackedWeight::default(),
         })
     }
 
-    /// (N, 3, H, W) -> (N, rows*cols, dim)
-    pub fn forward(&self, images: &Tensor) -> Result<Tensor> {
+    /// (N, 3, H, W) -> (N, rows*cols, dim), plus the (1, rows*cols, dim)
+    /// position embedding.
+    pub fn forward(&self, images: &Tensor, pos_embed: &Tensor, mode: OpsMode) -> Result<Tensor> {
         let (n, c, h, w) = images.dims4()?;
         let p = self.patch;
         let (rows, cols) = (h / p, w / p);
@@ -51,10 +57,29 @@ impl PatchEmbed {
             .permute((0, 2, 4, 1, 3, 5))?
             .reshape((n * rows * cols, patch_len))?;
         let kernel = self.weight.reshape((dim, patch_len))?;
+        // The reshaped weight is a new tensor, so a trainable weight keeps
+        // the candle path (the packed cache is for fixed weights).
+        if mode == OpsMode::Fused && !self.weight.is_variable() {
+            let positions = pos_embed
+                .broadcast_as((n, rows * cols, dim))?
+                .reshape((n * rows * cols, dim))?;
+            // One kernel for the product, the bias and the position add.
+            if let Some(tokens) = cpu_kernels::linear(
+                &patches,
+                &kernel,
+                &self.bias,
+                Some(&positions),
+                false,
+                &self.packed,
+            )? {
+                return tokens.reshape((n, rows * cols, dim));
+            }
+        }
         patches
             .matmul(&kernel.t()?)?
             .broadcast_add(&self.bias)?
-            .reshape((n, rows * cols, dim))
+            .reshape((n, rows * cols, dim))?
+            .broadcast_add(pos_embed)
     }
 }
 
@@ -93,10 +118,7 @@ impl Encoder {
     /// Images (N, 3, H, W) normalized to [-1, 1] -> tokens (N, P, enc_dim).
     /// Attention runs within each image (batch axis = frame).
     pub fn forward(&self, images: &Tensor, mode: OpsMode) -> Result<Tensor> {
-        let mut xs = self
-            .patch_embed
-            .forward(images)?
-            .broadcast_add(&self.pos_embed)?;
+        let mut xs = self.patch_embed.forward(images, &self.pos_embed, mode)?;
         for block in &self.blocks {
             xs = block.forward(&xs, mode)?;
         }

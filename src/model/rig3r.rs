@@ -371,7 +371,7 @@ impl Rig3r {
         let mode = self.ops_mode;
         let images = input.images.to_device(&self.device)?.to_dtype(DType::F32)?;
         // [0, 1] -> [-1, 1], the range DUSt3R-style encoders expect.
-        let images = ((images * 2.0)? - 1.0)?;
+        let images = images.affine(2.0, -1.0)?;
         let tokens = self.encoder.forward(&images, mode)?;
         let meta = self.metadata.forward(&input.frames, &self.device)?;
         let tokens = (tokens + meta)?;
@@ -398,7 +398,7 @@ impl Rig3r {
         let mode = self.ops_mode;
         let clock = Instant::now();
         let images = input.images.to_device(&self.device)?.to_dtype(DType::F32)?;
-        let images = ((images * 2.0)? - 1.0)?;
+        let images = images.affine(2.0, -1.0)?;
         let tokens = self.encoder.forward(&images, mode)?;
         let encoder = clock.elapsed().as_secs_f64();
         let meta = self.metadata.forward(&input.frames, &self.device)?;
