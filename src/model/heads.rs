@@ -152,6 +152,21 @@ impl FusionBlock {
         out_hw: (usize, usize),
         mode: OpsMode,
     ) -> Result<Tensor> {
+        resize(
+            &self.forward_unresized(path, skip, mode)?,
+            out_hw.0,
+            out_hw.1,
+            mode,
+        )
+    }
+
+    /// The block before its final resize.
+    fn forward_unresized(
+        &self,
+        path: Option<&Tensor>,
+        skip: &Tensor,
+        mode: OpsMode,
+    ) -> Result<Tensor> {
         let merged = match (path, &self.skip_unit) {
             (Some(path), Some(unit)) => (path + unit.forward(skip, mode)?)?,
             _ => skip.clone(),
@@ -160,12 +175,7 @@ impl FusionBlock {
         // DPT resizes, then applies the 1x1 conv. Both are linear per channel
         // / per pixel and the interpolation weights sum to 1, so the conv goes
         // first here: same result, computed at the lower resolution.
-        resize(
-            &self.out_conv.forward(&refined, mode)?,
-            out_hw.0,
-            out_hw.1,
-            mode,
-        )
+        self.out_conv.forward(&refined, mode)
     }
 }
 
@@ -244,17 +254,21 @@ impl DptHead {
         // the finest to twice its own size.
         let (_, _, h0, w0) = stages[0].dims4()?;
         let mut path: Option<Tensor> = None;
-        for stage in (0..4).rev() {
-            let out_hw = if stage == 0 {
-                (2 * h0, 2 * w0)
-            } else {
-                let (_, _, h, w) = stages[stage - 1].dims4()?;
-                (h, w)
-            };
-            path = Some(self.fusion[stage].forward(path.as_ref(), &stages[stage], out_hw, mode)?);
+        for stage in (1..4).rev() {
+            let (_, _, h, w) = stages[stage - 1].dims4()?;
+            path = Some(self.fusion[stage].forward(path.as_ref(), &stages[stage], (h, w), mode)?);
         }
-        let path = path.ok_or_else(|| candle_core::Error::Msg("DPT has no stages".into()))?;
-        let xs = self.head_conv1.forward(&path, mode)?;
+        // The finest block's output is resized to twice its size for the
+        // head's first conv; on the CPU the resize happens inside that
+        // conv's input copy.
+        let finest = self.fusion[0].forward_unresized(path.as_ref(), &stages[0], mode)?;
+        let head_hw = (2 * h0, 2 * w0);
+        let xs = match self.head_conv1.forward_resized(&finest, head_hw, mode)? {
+            Some(xs) => xs,
+            None => self
+                .head_conv1
+                .forward(&resize(&finest, head_hw.0, head_hw.1, mode)?, mode)?,
+        };
         let xs = resize(&xs, self.image_hw.0, self.image_hw.1, mode)?;
         let xs = self.head_conv2.forward(&xs, mode)?;
         if mode == OpsMode::Fused {

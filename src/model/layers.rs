@@ -214,6 +214,27 @@ impl Conv2d {
         Ok(ys)
     }
 
+    /// `conv(resize(x, out_hw))` with the bilinear (align_corners) resize
+    /// inside the conv's input copy; `None` where the CPU kernel does not
+    /// apply (the caller resizes, then convolves).
+    pub fn forward_resized(
+        &self,
+        xs: &Tensor,
+        out_hw: (usize, usize),
+        mode: OpsMode,
+    ) -> Result<Option<Tensor>> {
+        if mode != OpsMode::Fused || self.stride != 1 {
+            return Ok(None);
+        }
+        let ys = cpu_conv::conv_same_resized(xs, &self.weight, self.bias.as_ref(), out_hw)?;
+        if let Some(ys) = &ys {
+            let (out_ch, in_ch, k, _) = self.weight.dims4()?;
+            let (n, _, h, w) = ys.dims4()?;
+            count_flops(2 * (n * h * w * out_ch * in_ch * k * k) as u64);
+        }
+        Ok(ys)
+    }
+
     /// `conv(relu_input ? relu(x) : x) + residual`; on the CPU in `Fused`
     /// mode the ReLU and the add happen inside the conv kernel.
     pub fn forward_fused(

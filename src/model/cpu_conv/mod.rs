@@ -157,20 +157,62 @@ fn pad_frame(input: &[f32], c_in: usize, h: usize, w: usize, pad: usize, relu: b
     padded
 }
 
-/// A frame as the kernels read it: padded and ReLU'd where asked; a 1×1
-/// conv without ReLU reads its input as it is.
+/// One frame's (C_in, h_in, w_in) planes bilinearly resized (align_corners)
+/// to (h, w) straight into the zero-padded layout of [`pad_frame`], so a
+/// conv of a resized map never writes the resized map itself.
+fn pad_frame_resized(
+    input: &[f32],
+    c_in: usize,
+    (h_in, w_in): (usize, usize),
+    (h, w): (usize, usize),
+    pad: usize,
+) -> Vec<f32> {
+    let (hp, wp) = (h + 2 * pad, w + 2 * pad);
+    let mut padded = vec![0f32; hp * wp * c_in];
+    if h_in == 0 || w_in == 0 {
+        return padded;
+    }
+    let (rows, cols) = (
+        resample::align_corners_taps(h, h_in),
+        resample::align_corners_taps(w, w_in),
+    );
+    let mut wide = Vec::with_capacity(h_in * w);
+    for (c, dst) in padded.chunks_mut(hp * wp).enumerate() {
+        let plane = &input[c * h_in * w_in..(c + 1) * h_in * w_in];
+        resample::resize_plane(
+            plane,
+            w_in,
+            (&rows, &cols),
+            &mut wide,
+            (dst, pad * wp + pad, wp),
+        );
+    }
+    padded
+}
+
+/// How a conv reads its input frames.
+#[derive(Clone, Copy)]
+struct InputPrep {
+    /// ReLU on the way in.
+    relu: bool,
+    /// The input planes' size when they are to be resized to the output's.
+    resize_from: Option<(usize, usize)>,
+}
+
+/// A frame as the kernels read it: resized, padded and ReLU'd where asked;
+/// a 1×1 conv without ReLU or resize reads its input as it is.
 fn prepare_frame(
     frame: &[f32],
     c_in: usize,
     h: usize,
     w: usize,
     pad: usize,
-    relu: bool,
+    prep: InputPrep,
 ) -> Cow<'_, [f32]> {
-    if pad == 0 && !relu {
-        Cow::Borrowed(frame)
-    } else {
-        Cow::Owned(pad_frame(frame, c_in, h, w, pad, relu))
+    match prep.resize_from {
+        Some(from) => Cow::Owned(pad_frame_resized(frame, c_in, from, (h, w), pad)),
+        None if pad == 0 && !prep.relu => Cow::Borrowed(frame),
+        None => Cow::Owned(pad_frame(frame, c_in, h, w, pad, prep.relu)),
     }
 }
 
@@ -284,7 +326,19 @@ pub fn conv_same_fused(
     relu_input: bool,
     residual: Option<&Tensor>,
 ) -> Result<Option<Tensor>> {
-    conv_same_with(x, weight, bias, relu_input, residual, true)
+    conv_same_with(x, weight, bias, relu_input, residual, true, None)
+}
+
+/// `conv(resize(x, out_hw)) + bias`, the bilinear (align_corners) resize
+/// done inside the conv's padded input copy (DPT's last fusion output feeds
+/// the head's first conv this way). `None` where it does not apply.
+pub fn conv_same_resized(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    out_hw: (usize, usize),
+) -> Result<Option<Tensor>> {
+    conv_same_with(x, weight, bias, false, None, true, Some(out_hw))
 }
 
 fn conv_same_with(
@@ -294,8 +348,17 @@ fn conv_same_with(
     relu_input: bool,
     residual: Option<&Tensor>,
     allow_direct: bool,
+    out_hw: Option<(usize, usize)>,
 ) -> Result<Option<Tensor>> {
-    let (n, c_in, h, w) = x.dims4()?;
+    let (n, c_in, h_in, w_in) = x.dims4()?;
+    let (h, w) = out_hw.unwrap_or((h_in, w_in));
+    let prep = InputPrep {
+        relu: relu_input,
+        resize_from: ((h, w) != (h_in, w_in)).then_some((h_in, w_in)),
+    };
+    if prep.relu && prep.resize_from.is_some() {
+        return Ok(None);
+    }
     let (c_out, _, k, k_w) = weight.dims4()?;
     if k != k_w || (k != 1 && k != 3) {
         return Ok(None);
@@ -325,7 +388,7 @@ fn conv_same_with(
                     h,
                     w,
                 };
-                conv_frames(input, &ops, n, relu_input, allow_direct)
+                conv_frames(input, &ops, n, prep, allow_direct)
             };
             match &residual {
                 Some(r) => with_cpu_slice(r, |values| Ok(run(Some(values)))),
@@ -343,14 +406,15 @@ fn conv_frames(
     input: &[f32],
     ops: &ConvOperands,
     n: usize,
-    relu_input: bool,
+    prep: InputPrep,
     allow_direct: bool,
 ) -> Vec<f32> {
     let (c_in, c_out, h, w) = (ops.c_in, ops.c_out, ops.h, ops.w);
-    let frame_in = c_in * h * w;
+    let (h_in, w_in) = prep.resize_from.unwrap_or((h, w));
+    let frame_in = c_in * h_in * w_in;
     let frame_out = c_out * h * w;
     let pad = ops.kernel / 2;
-    let prepared = |frame| prepare_frame(frame, c_in, h, w, pad, relu_input);
+    let prepared = |frame| prepare_frame(frame, c_in, h, w, pad, prep);
     let parallel_frames = n >= rayon::current_num_threads();
     #[cfg(target_arch = "x86_64")]
     // Rows narrower than a 16-lane segment leave lanes idle; a 1×1 conv,

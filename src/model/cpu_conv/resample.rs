@@ -120,6 +120,53 @@ pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Opti
     cpu_tensor(computed.flatten(), &[n, c_out, h * k, w * k])
 }
 
+/// For each of `out_len` output samples, the two input samples it blends
+/// and the weight of the second: source coordinate i * (in - 1) / (out - 1)
+/// (bilinear with align_corners = true).
+pub(super) fn align_corners_taps(out_len: usize, in_len: usize) -> Vec<(usize, usize, f32)> {
+    (0..out_len)
+        .map(|i| {
+            let src = if out_len > 1 {
+                i as f64 * (in_len - 1) as f64 / (out_len - 1) as f64
+            } else {
+                0.0
+            };
+            let lo = (src.floor() as usize).min(in_len - 1);
+            let hi = (lo + 1).min(in_len - 1);
+            (lo, hi, (src - lo as f64) as f32)
+        })
+        .collect()
+}
+
+/// One (h, w) plane resized to `rows.len()` x `cols.len()`, output row y
+/// written at `out[offset + y * stride..]`; separable: every input row is
+/// resized along x once into `wide`, then each output row is one blend of
+/// two such rows (vectorizes).
+pub(super) fn resize_plane(
+    plane: &[f32],
+    w: usize,
+    (rows, cols): (&[(usize, usize, f32)], &[(usize, usize, f32)]),
+    wide: &mut Vec<f32>,
+    (out, offset, stride): (&mut [f32], usize, usize),
+) {
+    let out_w = cols.len();
+    wide.clear();
+    for row in plane.chunks(w) {
+        wide.extend(
+            cols.iter()
+                .map(|&(x0, x1, wx)| row[x0] + (row[x1] - row[x0]) * wx),
+        );
+    }
+    for (y, &(y0, y1, wy)) in rows.iter().enumerate() {
+        let top = &wide[y0 * out_w..(y0 + 1) * out_w];
+        let bottom = &wide[y1 * out_w..(y1 + 1) * out_w];
+        let o_row = &mut out[offset + y * stride..][..out_w];
+        for ((v, t), b) in o_row.iter_mut().zip(top).zip(bottom) {
+            *v = t + (b - t) * wy;
+        }
+    }
+}
+
 /// Bilinear resize of (N, C, H, W) with align_corners = true, planes in
 /// parallel (candle's CPU kernel is single-threaded scalar code).
 pub fn resize_bilinear_align_corners(
@@ -129,40 +176,12 @@ pub fn resize_bilinear_align_corners(
 ) -> Result<Option<Tensor>> {
     let (n, c, h, w) = x.dims4()?;
     let x = x.contiguous()?;
-    // Source coordinate of each output index: i * (in - 1) / (out - 1).
-    let taps = |out_len: usize, in_len: usize| -> Vec<(usize, usize, f32)> {
-        (0..out_len)
-            .map(|i| {
-                let src = if out_len > 1 {
-                    i as f64 * (in_len - 1) as f64 / (out_len - 1) as f64
-                } else {
-                    0.0
-                };
-                let lo = (src.floor() as usize).min(in_len - 1);
-                let hi = (lo + 1).min(in_len - 1);
-                (lo, hi, (src - lo as f64) as f32)
-            })
-            .collect()
-    };
-    let (rows, cols) = (taps(out_h, h), taps(out_w, w));
+    let (rows, cols) = (align_corners_taps(out_h, h), align_corners_taps(out_w, w));
     let computed = with_cpu_slice(&x, |input| {
         let out = par_zeroed(n * c * out_h * out_w, out_h * out_w, |index, o| {
             let plane = &input[index * h * w..(index + 1) * h * w];
-            // Separable: every input row resized along x once, then each
-            // output row one blend of two such rows (vectorizes).
-            let mut wide = vec![0f32; h * out_w];
-            for (wide_row, row) in wide.chunks_mut(out_w).zip(plane.chunks(w)) {
-                for (v, &(x0, x1, wx)) in wide_row.iter_mut().zip(&cols) {
-                    *v = row[x0] + (row[x1] - row[x0]) * wx;
-                }
-            }
-            for (o_row, &(y0, y1, wy)) in o.chunks_mut(out_w).zip(&rows) {
-                let top = &wide[y0 * out_w..(y0 + 1) * out_w];
-                let bottom = &wide[y1 * out_w..(y1 + 1) * out_w];
-                for ((v, t), b) in o_row.iter_mut().zip(top).zip(bottom) {
-                    *v = t + (b - t) * wy;
-                }
-            }
+            let mut wide = Vec::with_capacity(h * out_w);
+            resize_plane(plane, w, (&rows, &cols), &mut wide, (o, 0, out_w));
         });
         Ok(out)
     })?;

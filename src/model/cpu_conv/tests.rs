@@ -53,9 +53,10 @@ fn same_convs_match_candle_on_both_paths() {
                 let with_residual = (&plain + &residual).expect("add");
                 for allow_direct in [true, false] {
                     for (skip, expected) in [(None, &plain), (Some(&residual), &with_residual)] {
-                        let got = conv_same_with(&x, &kernel, Some(&b), relu, skip, allow_direct)
-                            .expect("conv")
-                            .expect("cpu f32");
+                        let got =
+                            conv_same_with(&x, &kernel, Some(&b), relu, skip, allow_direct, None)
+                                .expect("conv")
+                                .expect("cpu f32");
                         let diff = max_diff(expected, &got);
                         assert!(
                             diff < 1e-4,
@@ -77,6 +78,48 @@ fn same_convs_match_candle_on_both_paths() {
             max_diff(&expected, &got) < 1e-4,
             "no bias ({n},{c_in},{c_out},{h},{w})"
         );
+    }
+}
+
+#[test]
+fn conv_of_a_resized_map_matches_resize_then_conv() {
+    // (frames, c_in, c_out, h_in, w_in, h, w): up x2 as in the DPT head,
+    // batched and single-frame, a non-integer factor, and a downsize.
+    for (n, c_in, c_out, h_in, w_in, h, w) in [
+        (3, 4, 9, 8, 8, 16, 16),
+        (1, 3, 5, 5, 7, 10, 14),
+        (2, 2, 3, 6, 5, 9, 17),
+        (2, 3, 8, 9, 9, 4, 6),
+    ] {
+        let x = tensor(&[n, c_in, h_in, w_in], 1);
+        let b = tensor(&[c_out], 3);
+        for k in [1, 3] {
+            let kernel = tensor(&[c_out, c_in, k, k], 2 + k);
+            let expected = x
+                .upsample_bilinear2d(h, w, true)
+                .and_then(|r| r.conv2d(&kernel, k / 2, 1, 1, 1))
+                .and_then(|y| y.broadcast_add(&b.reshape((1, c_out, 1, 1))?))
+                .expect("candle");
+            for allow_direct in [true, false] {
+                let got = conv_same_with(
+                    &x,
+                    &kernel,
+                    Some(&b),
+                    false,
+                    None,
+                    allow_direct,
+                    Some((h, w)),
+                )
+                .expect("conv")
+                .expect("cpu f32");
+                assert_eq!(got.dims(), expected.dims());
+                let diff = max_diff(&expected, &got);
+                assert!(
+                    diff < 1e-4,
+                    "k{k} direct {allow_direct} ({n},{c_in},{c_out},{h_in}x{w_in}->{h}x{w}): {diff}"
+                );
+            }
+        }
     }
 }
 
