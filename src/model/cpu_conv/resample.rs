@@ -120,10 +120,13 @@ pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Opti
     cpu_tensor(computed.flatten(), &[n, c_out, h * k, w * k])
 }
 
-/// For each of `out_len` output samples, the two input samples it blends
-/// and the weight of the second: source coordinate i * (in - 1) / (out - 1)
-/// (bilinear with align_corners = true).
-pub(super) fn align_corners_taps(out_len: usize, in_len: usize) -> Vec<(usize, usize, f32)> {
+/// One output sample of a bilinear resize along an axis: the two input
+/// samples it blends and the weight of the second.
+pub(super) type Tap = (usize, usize, f32);
+
+/// The taps of `out_len` output samples: source coordinate
+/// i * (in - 1) / (out - 1) (bilinear with align_corners = true).
+pub(super) fn align_corners_taps(out_len: usize, in_len: usize) -> Vec<Tap> {
     (0..out_len)
         .map(|i| {
             let src = if out_len > 1 {
@@ -145,7 +148,7 @@ pub(super) fn align_corners_taps(out_len: usize, in_len: usize) -> Vec<(usize, u
 pub(super) fn resize_plane(
     plane: &[f32],
     w: usize,
-    (rows, cols): (&[(usize, usize, f32)], &[(usize, usize, f32)]),
+    (rows, cols): (&[Tap], &[Tap]),
     wide: &mut Vec<f32>,
     (out, offset, stride): (&mut [f32], usize, usize),
 ) {
