@@ -503,10 +503,12 @@ fn conv_frames(
     out
 }
 
-/// 3×3 conv with padding 1 and stride > 1 of (N, C_in, H, W): per frame a
-/// (C_in*9 x out pixels) patch matrix and one gemm with the (C_out, C_in*9)
-/// weight. The DPT's one strided conv has few output pixels, so the patch
-/// matrix is small. `None` where not f32 CPU.
+/// 3×3 conv with padding 1 and stride > 1 of (N, C_in, H, W): one patch
+/// matrix of every frame's output pixels (N*pixels x C_in*9) and one gemm
+/// with the (C_out, C_in*9) weight for the whole window, then a transpose
+/// into NCHW. The DPT's one strided conv has 16 output pixels per frame:
+/// a gemm per frame that narrow ran at ~70 GFLOP/s. `None` where not f32
+/// CPU.
 pub fn conv3x3_strided(
     x: &Tensor,
     weight: &Tensor,
@@ -521,54 +523,66 @@ pub fn conv3x3_strided(
     let (out_h, out_w) = ((h + 2 - 3) / stride + 1, (w + 2 - 3) / stride + 1);
     let pixels = out_h * out_w;
     let depth = c_in * 9;
+    let columns = n * pixels;
     let x = x.contiguous()?;
     let weight = weight.contiguous()?;
     let bias_values = bias_values(bias)?;
     let computed = with_cpu_slice(&x, |input| {
         with_cpu_slice(&weight, |kernel| {
-            let out = par_zeroed(n * c_out * pixels, c_out * pixels, |index, o| {
-                let frame = &input[index * c_in * h * w..(index + 1) * c_in * h * w];
-                // patches[(ci*9 + tap) * pixels + p], zero outside the image.
-                let mut patches = vec![0f32; depth * pixels];
-                for ci in 0..c_in {
-                    let plane = &frame[ci * h * w..(ci + 1) * h * w];
-                    for kh in 0..3 {
-                        for kw in 0..3 {
-                            let row = &mut patches[(ci * 9 + kh * 3 + kw) * pixels..][..pixels];
-                            for oy in 0..out_h {
-                                let y = (oy * stride + kh).wrapping_sub(1);
-                                if y >= h {
-                                    continue;
-                                }
-                                for ox in 0..out_w {
-                                    let x = (ox * stride + kw).wrapping_sub(1);
-                                    if x < w {
-                                        row[oy * out_w + ox] = plane[y * w + x];
-                                    }
+            // patches[(frame * pixels + p) * depth + ci*9 + tap], zero
+            // outside the image.
+            let patches = par_zeroed(columns * depth, pixels * depth, |frame, rows| {
+                let frame_in = &input[frame * c_in * h * w..(frame + 1) * c_in * h * w];
+                for (p, row) in rows.chunks_exact_mut(depth).enumerate() {
+                    let (oy, ox) = (p / out_w, p % out_w);
+                    for (ci, plane) in frame_in.chunks_exact(h * w).enumerate() {
+                        for kh in 0..3 {
+                            let y = (oy * stride + kh).wrapping_sub(1);
+                            if y >= h {
+                                continue;
+                            }
+                            for kw in 0..3 {
+                                let x = (ox * stride + kw).wrapping_sub(1);
+                                if x < w {
+                                    row[ci * 9 + kh * 3 + kw] = plane[y * w + x];
                                 }
                             }
                         }
                     }
                 }
-                fill_bias(o, pixels, bias_values.as_deref());
-                // SAFETY: dst (c_out x pixels) row-major in `o`, lhs the
-                // (c_out x depth) row-major kernel, rhs (depth x pixels)
-                // row-major `patches`; slices have exactly these sizes.
-                unsafe {
-                    gemm_f32(
-                        (c_out, pixels, depth),
-                        o.as_mut_ptr(),
-                        Strides::row_major(pixels),
-                        bias_values.is_some(),
-                        kernel.as_ptr(),
-                        Strides::row_major(depth),
-                        patches.as_ptr(),
-                        Strides::row_major(pixels),
-                        Parallelism::None,
-                    );
-                }
             });
-            Ok(out)
+            // (c_out x columns): channel-major over the whole window.
+            let mut grid = vec![0f32; c_out * columns];
+            fill_bias(&mut grid, columns, bias_values.as_deref());
+            // SAFETY: dst (c_out x columns) row-major in `grid`, lhs the
+            // (c_out x depth) row-major kernel, rhs (depth x columns) with
+            // element (d, j) at j*depth + d in `patches`; sizes as allocated.
+            unsafe {
+                gemm_f32(
+                    (c_out, columns, depth),
+                    grid.as_mut_ptr(),
+                    Strides::row_major(columns),
+                    bias_values.is_some(),
+                    kernel.as_ptr(),
+                    Strides::row_major(depth),
+                    patches.as_ptr(),
+                    Strides {
+                        col: depth as isize,
+                        row: 1,
+                    },
+                    Parallelism::Rayon(0),
+                );
+            }
+            // (c_out, frame, p) -> (frame, c_out, p).
+            Ok(par_zeroed(
+                n * c_out * pixels,
+                c_out * pixels,
+                |frame, out| {
+                    for (co, plane) in out.chunks_exact_mut(pixels).enumerate() {
+                        plane.copy_from_slice(&grid[co * columns + frame * pixels..][..pixels]);
+                    }
+                },
+            ))
         })
     })?;
     cpu_tensor(computed.flatten(), &[n, c_out, out_h, out_w])
