@@ -1,12 +1,12 @@
 //! AVX-512 linear layer `x W^T + b (+ residual)` for the transformer's
 //! shapes (no backward: fused inference only).
 //!
-//! The gemm crate runs the small preset's linears (1536 rows, k = 128 or
-//! 512, n = 128..512) at 31-50% of its own 1024^3 rate: with k this small
-//! its packing and the reload of the bias-filled output dominate. Here a
-//! register tile of 12 rows x 32 outputs (24 accumulators) walks the whole
-//! k once, reading W^T from 32-wide panels packed once per weight, and
-//! stores `acc + bias (+ residual)` once.
+//! For the small preset's linears (1536 rows, k = 128 or 512, n = 128..512)
+//! the gemm crate packs both operands per call and reloads the bias-filled
+//! output: best of 30 it ran them at 227-284 GFLOP/s, this kernel at
+//! 280-302. Here a register tile of 12 rows x 32 outputs (24 accumulators)
+//! walks the whole k once, reading W^T from 32-wide panels packed once per
+//! weight, and stores `acc + bias (+ residual)` once.
 
 #[cfg(target_arch = "x86_64")]
 use std::arch::x86_64::*;
