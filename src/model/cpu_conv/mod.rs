@@ -77,6 +77,15 @@ impl Strides {
             row: row as isize,
         }
     }
+
+    /// Column-major with `col` elements per column: the transpose of a
+    /// row-major matrix with rows of `col` values.
+    fn col_major(col: usize) -> Self {
+        Strides {
+            col: col as isize,
+            row: 1,
+        }
+    }
 }
 
 /// `dst (m x n) = [dst +] lhs (m x k) * rhs (k x n)` in f32, each operand
@@ -292,16 +301,10 @@ fn gemm_conv_frame(
                 gemm_f32(
                     (rows, c_out, c_in),
                     grid.as_mut_ptr(),
-                    Strides {
-                        col: rows as isize,
-                        row: 1,
-                    },
+                    Strides::col_major(rows),
                     tap != 0,
                     prepared.as_ptr().add(offset),
-                    Strides {
-                        col: plane as isize,
-                        row: 1,
-                    },
+                    Strides::col_major(plane),
                     ops.weight.as_ptr().add(tap),
                     Strides {
                         col: (k * k * c_in) as isize,
@@ -566,10 +569,7 @@ pub fn conv3x3_strided(
                     kernel.as_ptr(),
                     Strides::row_major(depth),
                     patches.as_ptr(),
-                    Strides {
-                        col: depth as isize,
-                        row: 1,
-                    },
+                    Strides::col_major(depth),
                     Parallelism::Rayon(0),
                 );
             }

@@ -44,10 +44,7 @@ pub fn tokens_conv1x1(
                         kernel.as_ptr(),
                         Strides::row_major(c),
                         frame.as_ptr(),
-                        Strides {
-                            col: c as isize,
-                            row: 1,
-                        },
+                        Strides::col_major(c),
                         Parallelism::None,
                     );
                 }
@@ -90,10 +87,7 @@ pub fn patch_upsample(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Opti
                         Strides::row_major(pixels),
                         false,
                         kernel.as_ptr(),
-                        Strides {
-                            col: rows as isize,
-                            row: 1,
-                        },
+                        Strides::col_major(rows),
                         frame.as_ptr(),
                         Strides::row_major(pixels),
                         Parallelism::None,
