@@ -214,6 +214,14 @@ enum BenchCommand {
         #[arg(long, default_value_t = 3)]
         repeat: usize,
     },
+    /// Each fused CPU kernel of the small forward against the path it replaces, on a 24-frame
+    /// window's shapes, with this machine's f32 matmul rate.
+    #[command(after_help = "Example:\n  rig3r bench kernels --repeat 30")]
+    Kernels {
+        /// Interleaved passes per kernel and baseline (the best of each is reported).
+        #[arg(long, default_value_t = 20)]
+        repeat: usize,
+    },
     /// Demux + JPEG decode throughput against bare JPEG decoding of the same images.
     #[command(after_help = "Example:\n  rig3r bench demux sample-logs/5cam-15s.mcap --repeat 3")]
     Demux {
@@ -483,6 +491,11 @@ fn run(cli: Cli) -> Result<()> {
             };
             let report = rig3r::model::bench_forward(&options, &candle_core::Device::Cpu)?;
             println!("{report}");
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Kernels { repeat }) => {
+            rig3r::model::tune_allocator();
+            println!("{}", rig3r::model::bench_kernels(repeat.max(1))?);
             Ok(())
         }
         Command::Train {

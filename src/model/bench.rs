@@ -92,7 +92,7 @@ pub fn matmul_gflops(device: &Device, size: usize, repeats: usize) -> Result<f64
 }
 
 /// Deterministic values in [0, 1) without a random generator.
-fn synthetic(dims: &[usize], salt: u64, device: &Device) -> Result<Tensor, ModelError> {
+pub(super) fn synthetic(dims: &[usize], salt: u64, device: &Device) -> Result<Tensor, ModelError> {
     let count: usize = dims.iter().product();
     let values: Vec<f32> = (0..count as u64)
         .map(|i| {

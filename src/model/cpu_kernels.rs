@@ -221,15 +221,13 @@ pub fn attention_from_qkv(qkv: &Tensor, heads: usize) -> Result<Option<Tensor>> 
 /// handles the head size and pays at the token count, or either one always
 /// (tests compare the two).
 #[derive(Debug, Clone, Copy, PartialEq)]
-enum AttentionPath {
+pub(super) enum AttentionPath {
     Auto,
-    #[cfg_attr(not(test), allow(dead_code))]
     Gemm,
-    #[cfg_attr(not(test), allow(dead_code))]
     Fused,
 }
 
-fn attention_from_qkv_with(
+pub(super) fn attention_from_qkv_with(
     qkv: &Tensor,
     heads: usize,
     path: AttentionPath,
@@ -395,7 +393,8 @@ pub fn cpu_view(t: &Tensor) -> Option<CpuView<'_>> {
 /// `x`: (.., in), `weight`: (out, in), `bias`: (out), `residual`: (.., out).
 /// The output buffer starts as `residual + bias`, and one accumulating gemm
 /// adds the product: no separate bias or residual pass, no zeroed matmul
-/// output. `None` where the CPU kernel does not apply.
+/// output. Where `linear_kernel` handles the sizes it runs instead. `None`
+/// where no CPU kernel applies.
 pub fn linear(
     x: &Tensor,
     weight: &Tensor,
@@ -403,6 +402,20 @@ pub fn linear(
     residual: Option<&Tensor>,
     apply_gelu: bool,
     packed: &PackedWeight,
+) -> Result<Option<Tensor>> {
+    linear_with(x, weight, bias, residual, apply_gelu, packed, true)
+}
+
+/// [`linear`], with the AVX-512 kernel allowed or not (`bench kernels`
+/// times both paths).
+pub(super) fn linear_with(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: &Tensor,
+    residual: Option<&Tensor>,
+    apply_gelu: bool,
+    packed: &PackedWeight,
+    allow_kernel: bool,
 ) -> Result<Option<Tensor>> {
     let (out_dim, in_dim) = weight.dims2()?;
     let mut dims = x.dims().to_vec();
@@ -439,7 +452,7 @@ pub fn linear(
         }
     }
     #[cfg(target_arch = "x86_64")]
-    if linear_kernel::handles(in_dim, out_dim) {
+    if allow_kernel && linear_kernel::handles(in_dim, out_dim) {
         let out = packed.with(ws, out_dim, in_dim, weight.is_variable(), |packed| {
             let ops = linear_kernel::LinearOperands {
                 x: xs,
@@ -460,7 +473,7 @@ pub fn linear(
         return Ok(Some(Tensor::from_vec(out, dims, x.device())?));
     }
     #[cfg(not(target_arch = "x86_64"))]
-    let _ = packed;
+    let _ = (packed, allow_kernel);
     let rows_per_task = (16_384 / out_dim.max(1)).max(1);
     let chunk = rows_per_task * out_dim;
     let mut out = match &rv {

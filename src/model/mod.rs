@@ -20,6 +20,7 @@ mod flash_attention;
 mod flops;
 mod heads;
 mod init;
+mod kernel_bench;
 mod layers;
 mod linear_kernel;
 mod metadata;
@@ -34,6 +35,7 @@ mod tests;
 pub use bench::{bench_forward, matmul_gflops, BenchOptions, BenchReport, BenchRow};
 pub use config::ModelConfig;
 pub use flops::{flops_per_forward, FlopCount};
+pub use kernel_bench::{bench_kernels, KernelReport, KernelRow};
 pub use metadata::FrameMetadata;
 pub use ops::OpsMode;
 pub use rig3r::{

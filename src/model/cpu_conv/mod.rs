@@ -332,6 +332,19 @@ pub fn conv_same_fused(
     conv_same_with(x, weight, bias, relu_input, residual, true, None)
 }
 
+/// [`conv_same_fused`] without a residual, on the register-tiled kernel
+/// or (`direct` false) the tap-by-tap gemm path (`bench kernels` times
+/// both).
+pub(in crate::model) fn conv_same_on_path(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    relu_input: bool,
+    direct: bool,
+) -> Result<Option<Tensor>> {
+    conv_same_with(x, weight, bias, relu_input, None, direct, None)
+}
+
 /// `conv(resize(x, out_hw)) + bias`, the bilinear (align_corners) resize
 /// done inside the conv's padded input copy (DPT's last fusion output feeds
 /// the head's first conv this way). `None` where it does not apply.
