@@ -95,6 +95,13 @@ pub struct SynthSampleConfig {
     /// Source images are rendered with their longer side between 1x and
     /// this many times the model's width (letterboxing then downsamples).
     pub max_source_scale: f64,
+    /// Probability that a sample drops every metadata field at once, on top
+    /// of the per-field dropout: at `metadata_dropout` 0.5 only 1/8 of the
+    /// samples are the metadata-free (Unstr) setting. 0 (the default, and
+    /// what configs without the field get) draws nothing extra, so their
+    /// samples stay exactly as before.
+    #[serde(default)]
+    pub no_metadata_probability: f64,
 }
 
 impl Default for SynthSampleConfig {
@@ -108,6 +115,7 @@ impl Default for SynthSampleConfig {
             focal_jitter: 1.25,
             max_stride: 4,
             max_source_scale: 2.0,
+            no_metadata_probability: 0.0,
         }
     }
 }
@@ -181,6 +189,9 @@ impl TrainConfig {
         }
         if !(0.0..=1.0).contains(&self.synth.metadata_dropout) {
             return fail("metadata_dropout must be in [0, 1]".into());
+        }
+        if !(0.0..=1.0).contains(&self.synth.no_metadata_probability) {
+            return fail("no_metadata_probability must be in [0, 1]".into());
         }
         if !(self.synth.min_crop > 0.0 && self.synth.min_crop <= 1.0) {
             return fail("min_crop must be in (0, 1]".into());

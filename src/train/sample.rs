@@ -335,12 +335,16 @@ pub fn metadata_plan(
     frame_labels.extend(rest);
     let camera_labels = distinct_labels(rng, 0, range, rig_cameras);
     let p = config.metadata_dropout;
+    let (keep_camera, keep_time, keep_rig) = (!rng.chance(p), !rng.chance(p), !rng.chance(p));
+    // Drawn only when enabled, so that older configs see the same samples.
+    let drop_all =
+        config.no_metadata_probability > 0.0 && rng.chance(config.no_metadata_probability);
     MetadataPlan {
         frame_labels,
         camera_labels,
-        keep_camera: !rng.chance(p),
-        keep_time: !rng.chance(p),
-        keep_rig: !rng.chance(p),
+        keep_camera: keep_camera && !drop_all,
+        keep_time: keep_time && !drop_all,
+        keep_rig: keep_rig && !drop_all,
     }
 }
 

@@ -587,3 +587,57 @@ fn resume_with_a_changed_config_fine_tunes_and_plain_resume_keeps_the_config() {
     assert_eq!(state["step"], 3);
     assert_eq!(state["train_config"]["frames_per_sample"], 3);
 }
+
+#[test]
+fn no_metadata_probability_drops_every_field_together() {
+    use super::sample::metadata_plan;
+    use crate::synth::scene::Rng;
+    let plans = |dropout: f64, drop_all: f64| -> Vec<MetadataPlan> {
+        let config = SynthSampleConfig {
+            metadata_dropout: dropout,
+            no_metadata_probability: drop_all,
+            ..SynthSampleConfig::default()
+        };
+        (0..400)
+            .map(|i| metadata_plan(&mut Rng::new(9000 + i), &config, 12, 5))
+            .collect()
+    };
+    let none_kept =
+        |p: &MetadataPlan| !p.keep_camera && !p.keep_time && !p.keep_rig;
+    let all_kept = |p: &MetadataPlan| p.keep_camera && p.keep_time && p.keep_rig;
+
+    assert!(plans(0.5, 1.0).iter().all(none_kept));
+    // Without per-field dropout a plan keeps everything or nothing, half each.
+    let whole = plans(0.0, 0.5);
+    assert!(whole.iter().all(|p| none_kept(p) || all_kept(p)));
+    let free = whole.iter().filter(|p| none_kept(p)).count();
+    assert!((160..=240).contains(&free), "{free} of 400 metadata-free");
+    // On top of dropout 0.5: 1/2 + 1/2 * 1/8 of the plans are metadata-free.
+    let mixed = plans(0.5, 0.5);
+    let free = mixed.iter().filter(|p| none_kept(p)).count();
+    assert!((180..=270).contains(&free), "{free} of 400 metadata-free");
+    // The knob changes dropout only: labels, and every plan at 0, are as before.
+    let before = plans(0.5, 0.0);
+    for (a, b) in before.iter().zip(&mixed) {
+        assert_eq!(a.frame_labels, b.frame_labels);
+        assert_eq!(a.camera_labels, b.camera_labels);
+        if !none_kept(b) {
+            assert_eq!(a, b);
+        }
+    }
+    let free_before = before.iter().filter(|p| none_kept(p)).count();
+    assert!((25..=80).contains(&free_before), "{free_before} of 400 at 1/8");
+}
+
+#[test]
+fn configs_without_no_metadata_probability_read_as_zero() {
+    let mut json: serde_json::Value =
+        serde_json::from_str(&TrainConfig::default().to_json()).expect("json");
+    let synth = json["synth"].as_object_mut().expect("synth object");
+    assert!(synth.remove("no_metadata_probability").is_some());
+    let config = TrainConfig::from_json(&json.to_string()).expect("older config parses");
+    assert_eq!(config.synth.no_metadata_probability, 0.0);
+    let mut bad = TrainConfig::default();
+    bad.synth.no_metadata_probability = 1.5;
+    assert!(bad.validate().is_err());
+}
