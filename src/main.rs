@@ -112,9 +112,11 @@ enum Command {
         /// Most frames per window.
         #[arg(long, default_value_t = rig3r::rig::DEFAULT_FRAME_BUDGET)]
         frame_budget: usize,
-        /// Points below this confidence are left out of the point clouds.
-        #[arg(long, default_value_t = 1.5)]
-        confidence: f32,
+        /// Which points go into the point clouds: `50%` drops each frame's least confident
+        /// half (the default: it suits any model's confidence scale); a number such as `1.5`
+        /// keeps the points with confidence at least that (confidence is 1 + exp(x) > 1).
+        #[arg(long, default_value_t = rig3r::out::ConfidenceFilter::default())]
+        confidence: rig3r::out::ConfidenceFilter,
         /// Keep every camera's own pose estimate. By default, when the model is given the rig
         /// calibration, the cameras of each timestep are placed from one fused rig pose, so they
         /// keep their calibrated mounting.
@@ -355,7 +357,7 @@ fn run(cli: Cli) -> Result<()> {
                     stride,
                     frame_budget,
                 },
-                confidence_threshold: confidence,
+                point_filter: confidence,
                 rigid_rig: !no_rigid_rig,
                 ..Default::default()
             };

@@ -10,7 +10,7 @@ use std::process::Command;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
 use rig3r::camera::Intrinsics;
-use rig3r::out::{OutputCamera, OutputFrame, OutputWriter, RigPose};
+use rig3r::out::{ConfidenceFilter, OutputCamera, OutputFrame, OutputWriter, RigPose};
 use rig3r::synth::{synthesize, RigPreset, SynthConfig};
 
 /// The Python with `rerun`: $RIG3R_PYTHON, else the repository's .venv.
@@ -80,7 +80,8 @@ fn write_output(dir: &Path) -> PathBuf {
         OutputCamera::new("left", "cam_left"),
         OutputCamera::new("right", "cam_right").with_rig_from_cam(iso(0.0, -0.5, 0.0)),
     ];
-    let mut writer = OutputWriter::create(&input, &output, cameras, 0.5).expect("create");
+    let mut writer = OutputWriter::create(&input, &output, cameras, ConfidenceFilter::AtLeast(0.5))
+        .expect("create");
     let t0 = rig3r::synth::write::START_NS + 100_000_000;
     for step in 0..3u64 {
         let t = t0 + step * 100_000_000;

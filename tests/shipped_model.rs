@@ -73,4 +73,22 @@ fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
         "every frame gets a pose"
     );
     assert!(report.metric);
+    // The default point filter is relative, so the shipped model's clouds are
+    // not empty whatever its confidence scale: about half of every frame's points.
+    let bytes = std::fs::read(dir.path().join("out.mcap")).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    let output = summary
+        .metadata_indexes
+        .iter()
+        .map(|index| mcap::read::metadata(&bytes, index).unwrap())
+        .find(|m| m.name == "rig3r.output")
+        .expect("rig3r.output metadata");
+    let count = |key: &str| -> f64 { output.metadata[key].parse().unwrap() };
+    let (kept, dropped) = (count("points"), count("points_dropped"));
+    let share = kept / (kept + dropped);
+    assert!(
+        (0.4..=0.75).contains(&share),
+        "{kept} points kept, {dropped} dropped"
+    );
+    assert_eq!(output.metadata["point_confidence_filter"], "50%");
 }

@@ -721,7 +721,7 @@ pub fn evaluate(
             let process_options = ProcessOptions {
                 metadata: Some(selection),
                 window: options.window.clone(),
-                confidence_threshold: options.confidence_threshold,
+                point_filter: crate::out::ConfidenceFilter::AtLeast(options.confidence_threshold),
                 rigid_rig,
                 ..Default::default()
             };

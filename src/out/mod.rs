@@ -28,6 +28,7 @@
 
 mod copy;
 mod encode;
+pub mod filter;
 #[cfg(feature = "rerun")]
 pub mod rrd;
 #[cfg(test)]
@@ -47,6 +48,7 @@ use crate::util::atomic_file::AtomicFile;
 
 pub use copy::CopyStats;
 use encode::Trajectory;
+pub use filter::ConfidenceFilter;
 
 /// Root frame of the results; unrelated to any world frame of the input.
 pub const WORLD_FRAME: &str = "rig3r_world";
@@ -176,7 +178,7 @@ pub struct OutputWriter {
     tf: u16,
     trajectory_channel: u16,
     trajectory: Trajectory,
-    confidence_threshold: f32,
+    point_filter: ConfidenceFilter,
     stats: OutputStats,
     warnings: Vec<String>,
 }
@@ -216,7 +218,7 @@ impl OutputWriter {
         input: &Path,
         output: &Path,
         cameras: Vec<OutputCamera>,
-        confidence_threshold: f32,
+        point_filter: ConfidenceFilter,
     ) -> Result<Self, OutputError> {
         let mut seen = BTreeSet::new();
         for camera in &cameras {
@@ -284,7 +286,7 @@ impl OutputWriter {
             tf,
             trajectory_channel,
             trajectory: Trajectory::new(TRAJECTORY_MAX_POSES),
-            confidence_threshold,
+            point_filter,
             stats: OutputStats {
                 copied,
                 ..Default::default()
@@ -351,8 +353,8 @@ impl OutputWriter {
     }
 
     /// Write one camera's results: its frame transform on `/rig3r/tf`, its
-    /// estimated calibration and its points with confidence at least the
-    /// threshold (and finite), both in frame `rig3r_<cam>`.
+    /// estimated calibration and the finite points its confidence filter
+    /// keeps, both in frame `rig3r_<cam>`.
     pub fn write_frame(&mut self, frame: &OutputFrame) -> Result<(), OutputError> {
         let bad = |what: String| OutputError::Frame {
             camera: frame.camera,
@@ -398,7 +400,11 @@ impl OutputWriter {
         self.writer
             .calibration(calibration_channel, t, &frame_id, &frame.intrinsics)
             .map_err(|e| self.mcap_error(e))?;
-        let (bytes, kept) = encode::point_cloud(frame, &frame_id, self.confidence_threshold);
+        let (bytes, kept) = encode::point_cloud(
+            frame,
+            &frame_id,
+            self.point_filter.frame_threshold(&frame.confidence),
+        );
         self.writer
             .write(points_channel, t, &bytes)
             .map_err(|e| self.mcap_error(e))?;
@@ -459,8 +465,8 @@ impl OutputWriter {
         put("tf_topic".into(), TF_TOPIC.into());
         put("trajectory_topic".into(), TRAJECTORY_TOPIC.into());
         put(
-            "confidence_threshold".into(),
-            self.confidence_threshold.to_string(),
+            "point_confidence_filter".into(),
+            self.point_filter.to_string(),
         );
         put(
             "cameras".into(),

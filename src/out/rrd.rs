@@ -9,7 +9,7 @@
 //! | `world` | ViewCoordinates RIGHT_HAND_Z_UP (static; only when the world is z-up) |
 //! | `world/cam/<cam>` | Transform3D world_from_cam |
 //! | `world/cam/<cam>/image` | Pinhole (RDF) and the letterboxed model-input Image |
-//! | `world/cam/<cam>/points` | Points3D in the camera frame, coloured, confidence-thresholded |
+//! | `world/cam/<cam>/points` | Points3D in the camera frame, coloured, confidence-filtered |
 //! | `world/trajectory` | LineStrips3D: the reference camera's centres so far |
 //!
 //! The image is the model's letterboxed input, so the pinhole is the estimated
@@ -30,7 +30,7 @@ use rerun::{
     Transform3D, ViewCoordinates,
 };
 
-use crate::out::sanitize_name;
+use crate::out::{sanitize_name, ConfidenceFilter};
 use crate::pipeline::{DecodedFrame, PipelineError, WindowOutput, WindowSink};
 use crate::util::atomic_file::AtomicFile;
 
@@ -43,7 +43,7 @@ pub struct RrdSink {
     /// Entity path per camera index, e.g. "world/cam/front".
     entities: Vec<String>,
     reference: usize,
-    confidence_threshold: f32,
+    point_filter: ConfidenceFilter,
     trajectory: Vec<[f32; 3]>,
     last_reference_timestep: Option<usize>,
     frames: u64,
@@ -66,7 +66,7 @@ impl RrdSink {
         camera_names: &[String],
         reference: usize,
         z_up: bool,
-        confidence_threshold: f32,
+        point_filter: ConfidenceFilter,
     ) -> Result<Self, PipelineError> {
         let file =
             AtomicFile::reserve(destination, inputs).map_err(|e| io_error(destination, e))?;
@@ -90,7 +90,7 @@ impl RrdSink {
             destination: destination.to_path_buf(),
             entities,
             reference,
-            confidence_threshold,
+            point_filter,
             trajectory: Vec::new(),
             last_reference_timestep: None,
             frames: 0,
@@ -166,7 +166,7 @@ impl RrdSink {
             .map_err(|e| self.error(e))?;
         }
 
-        let threshold = self.confidence_threshold;
+        let threshold = self.point_filter.frame_threshold(&decoded.confidence);
         let mut positions = Vec::new();
         let mut colors = Vec::new();
         for ((p, c), conf) in decoded
@@ -359,7 +359,15 @@ mod tests {
         let input = dir.path().join("in.mcap");
         std::fs::write(&input, b"not really an mcap").unwrap();
         let names = vec!["front".to_string(), "left".to_string()];
-        let mut sink = RrdSink::create(&dest, &[&input], &names, 0, true, 1.5).unwrap();
+        let mut sink = RrdSink::create(
+            &dest,
+            &[&input],
+            &names,
+            0,
+            true,
+            ConfidenceFilter::AtLeast(1.5),
+        )
+        .unwrap();
         let (window, cameras, placed) = window_output_parts();
         sink.window(&WindowOutput {
             window: &window,

@@ -142,7 +142,8 @@ fn output_copies_input_and_adds_results() {
     let output = dir.path().join("out.mcap");
     let input_before = std::fs::read(&input).unwrap();
 
-    let mut writer = OutputWriter::create(&input, &output, cameras(), 0.5).unwrap();
+    let mut writer =
+        OutputWriter::create(&input, &output, cameras(), ConfidenceFilter::AtLeast(0.5)).unwrap();
     assert!(writer.warnings().is_empty(), "{:?}", writer.warnings());
     assert!(
         !output.exists(),
@@ -370,7 +371,8 @@ fn copies_metadata_attachments_and_odd_channels() {
         w.finish().unwrap();
     }
     let output = dir.path().join("out.mcap");
-    let writer = OutputWriter::create(&input, &output, vec![], 0.0).unwrap();
+    let writer =
+        OutputWriter::create(&input, &output, vec![], ConfidenceFilter::AtLeast(0.0)).unwrap();
     assert_eq!(writer.stats().copied.messages, 4);
     assert_eq!(writer.stats().copied.skipped_messages, 1);
     assert!(
@@ -424,7 +426,7 @@ fn refuses_output_equal_to_input() {
     let input = synth_input(dir.path());
     let before = std::fs::read(&input).unwrap();
     let same = dir.path().join(".").join("in.mcap");
-    let err = OutputWriter::create(&input, &same, cameras(), 0.5)
+    let err = OutputWriter::create(&input, &same, cameras(), ConfidenceFilter::AtLeast(0.5))
         .err()
         .expect("refused");
     let message = err.to_string();
@@ -442,7 +444,9 @@ fn failed_write_leaves_no_file() {
 
     // A bad frame is an error; dropping the writer afterwards removes the partial file.
     {
-        let mut writer = OutputWriter::create(&input, &output, cameras(), 0.5).unwrap();
+        let mut writer =
+            OutputWriter::create(&input, &output, cameras(), ConfidenceFilter::AtLeast(0.5))
+                .unwrap();
         writer.write_rig_pose(&rig_pose(T0, 0)).unwrap();
         let err = writer.write_frame(&frame(5, T0, 3)).unwrap_err();
         assert!(err.to_string().contains("no such camera"), "{err}");
@@ -460,7 +464,7 @@ fn failed_write_leaves_no_file() {
     // An input that is not MCAP.
     let junk = dir.path().join("junk.mcap");
     std::fs::write(&junk, b"not an mcap file at all").unwrap();
-    let err = OutputWriter::create(&junk, &output, cameras(), 0.5)
+    let err = OutputWriter::create(&junk, &output, cameras(), ConfidenceFilter::AtLeast(0.5))
         .err()
         .expect("junk refused");
     assert!(err.to_string().contains("not a readable MCAP"), "{err}");
@@ -469,7 +473,7 @@ fn failed_write_leaves_no_file() {
 
     // Duplicate camera names.
     let twins = vec![OutputCamera::new("a b", "x"), OutputCamera::new("a_b", "y")];
-    assert!(OutputWriter::create(&input, &output, twins, 0.5).is_err());
+    assert!(OutputWriter::create(&input, &output, twins, ConfidenceFilter::AtLeast(0.5)).is_err());
 }
 
 #[test]
@@ -480,7 +484,8 @@ fn damaged_input_is_copied_up_to_the_damage() {
     let cut = dir.path().join("cut.mcap");
     std::fs::write(&cut, &bytes[..bytes.len() * 2 / 3]).unwrap();
     let output = dir.path().join("out.mcap");
-    let writer = OutputWriter::create(&cut, &output, cameras(), 0.5).unwrap();
+    let writer =
+        OutputWriter::create(&cut, &output, cameras(), ConfidenceFilter::AtLeast(0.5)).unwrap();
     assert!(
         writer.warnings().iter().any(|w| w.contains("damage")),
         "{:?}",

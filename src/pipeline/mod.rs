@@ -19,7 +19,7 @@ use serde::Serialize;
 
 use crate::discovery::{DiscoveredRig, DiscoveryConfig, RigDiscovery, WindowDiscovery};
 use crate::log::{LogInfo, LogReader};
-use crate::out::{OutputCamera, OutputFrame, OutputWriter, RigPose};
+use crate::out::{ConfidenceFilter, OutputCamera, OutputFrame, OutputWriter, RigPose};
 use crate::rig::{
     reference_camera, MetadataSelection, RigGeometry, RigStream, RigWindow, SyncConfig,
     Synchronizer, WindowConfig, WindowPlan, Windower,
@@ -57,8 +57,8 @@ pub struct ProcessOptions {
     pub metadata: Option<MetadataSelection>,
     pub window: WindowConfig,
     pub sync: SyncConfig,
-    /// Points below this confidence are left out of the output clouds.
-    pub confidence_threshold: f32,
+    /// Which points go into the output clouds.
+    pub point_filter: ConfidenceFilter,
     /// Model name and config as recorded in the output.
     pub model_name: String,
     /// With rig metadata in a metric window, place the calibrated cameras of
@@ -72,7 +72,7 @@ impl Default for ProcessOptions {
             metadata: None,
             window: WindowConfig::default(),
             sync: SyncConfig::default(),
-            confidence_threshold: 1.5,
+            point_filter: ConfidenceFilter::default(),
             model_name: String::new(),
             rigid_rig: true,
         }
@@ -253,7 +253,7 @@ pub fn process_with_sink(
         .iter()
         .map(|c| OutputCamera::new(c.name.clone(), c.frame_id.clone()))
         .collect();
-    let mut writer = OutputWriter::create(input, output, cameras, options.confidence_threshold)?;
+    let mut writer = OutputWriter::create(input, output, cameras, options.point_filter)?;
     times.write_s += clock.elapsed().as_secs_f64();
 
     let reference_frames = info.cameras[reference].frame_count as usize;

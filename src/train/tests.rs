@@ -602,8 +602,7 @@ fn no_metadata_probability_drops_every_field_together() {
             .map(|i| metadata_plan(&mut Rng::new(9000 + i), &config, 12, 5))
             .collect()
     };
-    let none_kept =
-        |p: &MetadataPlan| !p.keep_camera && !p.keep_time && !p.keep_rig;
+    let none_kept = |p: &MetadataPlan| !p.keep_camera && !p.keep_time && !p.keep_rig;
     let all_kept = |p: &MetadataPlan| p.keep_camera && p.keep_time && p.keep_rig;
 
     assert!(plans(0.5, 1.0).iter().all(none_kept));
@@ -626,7 +625,10 @@ fn no_metadata_probability_drops_every_field_together() {
         }
     }
     let free_before = before.iter().filter(|p| none_kept(p)).count();
-    assert!((25..=80).contains(&free_before), "{free_before} of 400 at 1/8");
+    assert!(
+        (25..=80).contains(&free_before),
+        "{free_before} of 400 at 1/8"
+    );
 }
 
 #[test]
