@@ -416,11 +416,27 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let input = dir.path().join("in.mcap");
         std::fs::write(&input, b"x").unwrap();
-        assert!(RrdSink::create(&input, &[&input], &[], 0, false, 1.5).is_err());
+        assert!(RrdSink::create(
+            &input,
+            &[&input],
+            &[],
+            0,
+            false,
+            ConfidenceFilter::AtLeast(1.5)
+        )
+        .is_err());
         assert_eq!(std::fs::read(&input).unwrap(), b"x");
 
         let dest = dir.path().join("dropped.rrd");
-        let sink = RrdSink::create(&dest, &[&input], &["a".into()], 0, false, 1.5).unwrap();
+        let sink = RrdSink::create(
+            &dest,
+            &[&input],
+            &["a".into()],
+            0,
+            false,
+            ConfidenceFilter::AtLeast(1.5),
+        )
+        .unwrap();
         drop(sink);
         assert!(!dest.exists());
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 1);
