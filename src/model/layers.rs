@@ -262,9 +262,12 @@ impl Conv2d {
             Some(ys) => ys,
             None => {
                 let xs = if relu_input { xs.relu()? } else { xs.clone() };
-                let ys = xs
-                    .contiguous()?
-                    .conv2d(&self.weight, self.padding, self.stride, 1, 1)?;
+                let ys = if mode == OpsMode::Differentiable && self.stride == 1 {
+                    conv_same_by_matmul(&xs, &self.weight)?
+                } else {
+                    xs.contiguous()?
+                        .conv2d(&self.weight, self.padding, self.stride, 1, 1)?
+                };
                 let ys = match &self.bias {
                     Some(b) => ys.broadcast_add(&b.reshape((1, out_ch, 1, 1))?)?,
                     None => ys,
@@ -279,6 +282,47 @@ impl Conv2d {
         count_flops(2 * (n * h * w * out_ch * in_ch * k * k) as u64);
         Ok(ys)
     }
+}
+
+/// Stride-1 "same" convolution (odd square kernel, no bias) as one matmul
+/// of the weight against the input's shifted copies stacked along channels
+/// (im2col from differentiable ops). For training: candle 0.11's conv2d
+/// backward runs the input gradient through its direct conv_transpose2d
+/// kernel, which took about a third of a training step; the backward of
+/// pad, narrow, cat and matmul is gemm and copies.
+pub fn conv_same_by_matmul(xs: &Tensor, weight: &Tensor) -> Result<Tensor> {
+    let (n, in_ch, h, w) = xs.dims4()?;
+    let (out_ch, weight_in, k, k_w) = weight.dims4()?;
+    if weight_in != in_ch || k != k_w || k % 2 == 0 {
+        candle_core::bail!(
+            "conv_same_by_matmul: weight {:?} for input {:?}",
+            weight.dims(),
+            xs.dims()
+        );
+    }
+    let columns = if k == 1 {
+        xs.reshape((n, in_ch, h * w))?
+    } else {
+        let pad = k / 2;
+        let padded = xs.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?;
+        let mut shifted = Vec::with_capacity(k * k);
+        for dy in 0..k {
+            let rows = padded.narrow(2, dy, h)?;
+            for dx in 0..k {
+                shifted.push(rows.narrow(3, dx, w)?);
+            }
+        }
+        // (n, k*k*in, h*w), channel index (dy*k + dx)*in + c.
+        Tensor::cat(&shifted, 1)?.reshape((n, k * k * in_ch, h * w))?
+    };
+    // weight (out, in, dy, dx) -> (out, dy, dx, in) to match the columns.
+    let kernel = weight
+        .permute((0, 2, 3, 1))?
+        .reshape((1, out_ch, k * k * in_ch))?;
+    kernel
+        .broadcast_as((n, out_ch, k * k * in_ch))?
+        .matmul(&columns)?
+        .reshape((n, out_ch, h, w))
 }
 
 /// Transposed convolution with kernel == stride (non-overlapping), as in

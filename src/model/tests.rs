@@ -443,3 +443,54 @@ fn bench_reports_rates_and_ratios() {
         "{text}"
     );
 }
+
+#[test]
+fn conv_by_matmul_matches_candle_conv2d_and_its_gradients() {
+    use candle_core::Var;
+    let device = Device::Cpu;
+    for (in_ch, out_ch, k, h, w) in [(3, 5, 3, 7, 6), (4, 2, 1, 5, 5), (2, 3, 5, 6, 9)] {
+        let xs = Var::from_vec(pattern(2 * in_ch * h * w, k), (2, in_ch, h, w), &device)
+            .expect("input");
+        let weight = Var::from_vec(
+            pattern(out_ch * in_ch * k * k, 3 + k)
+                .iter()
+                .map(|v| v - 0.5)
+                .collect(),
+            (out_ch, in_ch, k, k),
+            &device,
+        )
+        .expect("weight");
+        let ours = super::layers::conv_same_by_matmul(xs.as_tensor(), weight.as_tensor())
+            .expect("ours");
+        let candle = xs
+            .as_tensor()
+            .conv2d(weight.as_tensor(), k / 2, 1, 1, 1)
+            .expect("candle");
+        assert!(max_abs_diff(&ours, &candle) < 1e-5, "k {k}: outputs differ");
+        // A loss that weights every output differently, so a permuted
+        // gradient cannot pass.
+        let probe = Tensor::from_vec(pattern(ours.elem_count(), 11), ours.dims(), &device)
+            .expect("probe");
+        let our_grads = (ours * &probe)
+            .expect("mul")
+            .sum_all()
+            .expect("sum")
+            .backward()
+            .expect("backward");
+        let candle_grads = (candle * &probe)
+            .expect("mul")
+            .sum_all()
+            .expect("sum")
+            .backward()
+            .expect("backward");
+        for var in [&xs, &weight] {
+            let ours = our_grads.get(var.as_tensor()).expect("our gradient");
+            let theirs = candle_grads.get(var.as_tensor()).expect("candle gradient");
+            assert!(max_abs_diff(ours, theirs) < 1e-4, "k {k}: gradients differ");
+            assert!(max_abs_diff(ours, &ours.zeros_like().expect("zeros")) > 0.0);
+        }
+    }
+    let bad = Tensor::zeros((1, 3, 4, 4), candle_core::DType::F32, &device).expect("input");
+    let even = Tensor::zeros((2, 3, 2, 2), candle_core::DType::F32, &device).expect("weight");
+    assert!(super::layers::conv_same_by_matmul(&bad, &even).is_err());
+}
