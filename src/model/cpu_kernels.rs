@@ -6,7 +6,7 @@
 //! branch-free polynomial that LLVM vectorizes, compiled for AVX-512 / AVX2
 //! when the CPU has them (chosen at run time).
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 use super::linear_kernel::{self, PackedWeight};
@@ -93,6 +93,19 @@ fn gelu_body(input: &[f32], out: &mut [f32]) {
     }
 }
 
+/// `out = grad * d gelu(x) / dx` for the form in [`gelu_body`]: with
+/// `s = sigmoid(2u)`, `d(x s)/dx = s + x s (1 - s) 2u'`.
+#[inline(always)]
+fn gelu_grad_body(input: &[f32], grad: &[f32], out: &mut [f32]) {
+    const TWO_SQRT_2_OVER_PI: f32 = 2.0 * 0.797_884_6;
+    for ((o, &x), &g) in out.iter_mut().zip(input).zip(grad) {
+        let two_u = TWO_SQRT_2_OVER_PI * x * (0.044_715 * x).mul_add(x, 1.0);
+        let s = 1.0 / (1.0 + fast_exp(-two_u));
+        let two_du = TWO_SQRT_2_OVER_PI * (3.0 * 0.044_715 * x).mul_add(x, 1.0);
+        *o = g * (x * s * (1.0 - s)).mul_add(two_du, s);
+    }
+}
+
 /// Instantiates `body` for AVX-512 and AVX2 and picks one at run time.
 macro_rules! dispatch {
     ($name:ident, $body:ident, ($($arg:ident: $ty:ty),*)) => {
@@ -127,6 +140,7 @@ macro_rules! dispatch {
 dispatch!(softmax_row, softmax_row_body, (row: &mut [f32]));
 dispatch!(exp_row, exp_row_body, (row: &mut [f32]) -> f32);
 dispatch!(gelu_slice, gelu_body, (input: &[f32], out: &mut [f32]));
+dispatch!(gelu_grad_slice, gelu_grad_body, (input: &[f32], grad: &[f32], out: &mut [f32]));
 
 /// Contiguous f32 values of a CPU storage, or an error.
 fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
@@ -172,6 +186,65 @@ impl CustomOp1 for Gelu {
         });
         Ok((CpuStorage::F32(out), layout.shape().clone()))
     }
+}
+
+/// GELU with a backward pass (for training): the forward kernel of
+/// [`Gelu`], the gradient in one pass ([`GeluGrad`]). candle's own GELU
+/// backward is about ten tensor ops, powf and tanh among them.
+struct TrainableGelu;
+
+impl CustomOp1 for TrainableGelu {
+    fn name(&self) -> &'static str {
+        "rig3r-trainable-gelu"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        Gelu.cpu_fwd(storage, layout)
+    }
+
+    fn bwd(&self, arg: &Tensor, _res: &Tensor, grad_res: &Tensor) -> Result<Option<Tensor>> {
+        arg.detach()
+            .contiguous()?
+            .apply_op2_no_bwd(&grad_res.contiguous()?, &GeluGrad)
+            .map(Some)
+    }
+}
+
+/// `(x, grad) -> grad * gelu'(x)`.
+struct GeluGrad;
+
+impl CustomOp2 for GeluGrad {
+    fn name(&self) -> &'static str {
+        "rig3r-gelu-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        input_storage: &CpuStorage,
+        input_layout: &Layout,
+        grad_storage: &CpuStorage,
+        grad_layout: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if input_layout.shape() != grad_layout.shape() {
+            candle_core::bail!("{}: input and gradient shapes differ", self.name());
+        }
+        let input = contiguous_f32(input_storage, input_layout, self.name())?;
+        let grad = contiguous_f32(grad_storage, grad_layout, self.name())?;
+        let out = par_zeroed(input.len(), 16_384, |index, o| {
+            let start = index * 16_384;
+            gelu_grad_slice(&input[start..][..o.len()], &grad[start..][..o.len()], o)
+        });
+        Ok((CpuStorage::F32(out), input_layout.shape().clone()))
+    }
+}
+
+/// Differentiable tanh-approximated GELU; `None` where the CPU kernel does
+/// not apply.
+pub fn trainable_gelu(xs: &Tensor) -> Result<Option<Tensor>> {
+    if !applies(xs) {
+        return Ok(None);
+    }
+    xs.contiguous()?.apply_op1(TrainableGelu).map(Some)
 }
 
 /// Whether the vectorized CPU kernels apply to `xs`.
@@ -876,5 +949,34 @@ mod tests {
         let gelu_out = gelu(&xs).expect("gelu").expect("cpu");
         let reference = xs.gelu().expect("candle gelu");
         assert!(diff(gelu_out, reference) < 1e-5);
+    }
+
+    #[test]
+    fn trainable_gelu_matches_candle_gelu_and_its_gradient() {
+        // Wide range (saturated tails too), odd length for the tails of
+        // the vector loops and the parallel chunks.
+        let len = 40_001;
+        let values: Vec<f32> = (0..len).map(|i| (i as f32 / len as f32 - 0.5) * 16.0).collect();
+        let xs = candle_core::Var::from_vec(values, len, &Device::Cpu).expect("xs");
+        let probe: Vec<f32> = (0..len).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
+        let probe = Tensor::from_vec(probe, len, &Device::Cpu).expect("probe");
+        let ours = trainable_gelu(xs.as_tensor()).expect("gelu").expect("cpu");
+        let reference = xs.as_tensor().gelu().expect("candle gelu");
+        let max_diff = |a: &Tensor, b: &Tensor| {
+            (a - b)
+                .and_then(|d| d.abs()?.max(0)?.to_scalar::<f32>())
+                .expect("diff")
+        };
+        assert!(max_diff(&ours, &reference) < 1e-5);
+        let gradient = |ys: &Tensor| {
+            let grads = (ys * &probe)
+                .and_then(|t| t.sum_all()?.backward())
+                .expect("backward");
+            grads.get(xs.as_tensor()).expect("gradient").clone()
+        };
+        let (ours, reference) = (gradient(&ours), gradient(&reference));
+        // candle's backward rounds its constants to 6 digits.
+        assert!(max_diff(&ours, &reference) < 1e-4, "{}", max_diff(&ours, &reference));
+        assert!(max_diff(&reference, &reference.zeros_like().expect("zeros")) > 0.5);
     }
 }

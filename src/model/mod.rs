@@ -27,6 +27,7 @@ mod metadata;
 mod ops;
 mod par_buffer;
 mod rig3r;
+mod trainable_attention;
 mod transformer;
 
 #[cfg(test)]

@@ -63,15 +63,17 @@ pub fn softmax_last_dim(xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
     }
 }
 
-/// GELU (tanh approximation). Fused mode uses the vectorized CPU kernel;
-/// candle's op (with backward) otherwise.
+/// GELU (tanh approximation): the vectorized CPU kernel (in Differentiable
+/// mode with its own backward), candle's op elsewhere.
 pub fn gelu(xs: &Tensor, mode: OpsMode) -> Result<Tensor> {
-    if mode == OpsMode::Fused {
-        if let Some(ys) = cpu_kernels::gelu(xs)? {
-            return Ok(ys);
-        }
+    let fast = match mode {
+        OpsMode::Fused => cpu_kernels::gelu(xs)?,
+        OpsMode::Differentiable => cpu_kernels::trainable_gelu(xs)?,
+    };
+    match fast {
+        Some(ys) => Ok(ys),
+        None => xs.gelu(),
     }
-    xs.gelu()
 }
 
 /// Bytes one attention score block may take before queries are processed in

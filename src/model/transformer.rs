@@ -7,6 +7,7 @@ use candle_nn::VarBuilder;
 use super::cpu_kernels;
 use super::layers::{LayerNorm, Linear, Mlp};
 use super::ops::{self, OpsMode};
+use super::trainable_attention;
 
 /// Multi-head self-attention over the token axis of (B, T, D).
 #[derive(Debug, Clone)]
@@ -39,6 +40,13 @@ impl Attention {
                     .proj
                     .forward_with(&attended, Some(residual), false, mode);
             }
+        }
+        if mode == OpsMode::Differentiable && trainable_attention::applies(&qkv, self.heads) {
+            ops::count_flops(4 * (batch * tokens * tokens * dim) as u64);
+            let attended = trainable_attention::attention(&qkv, self.heads)?;
+            return self
+                .proj
+                .forward_with(&attended, Some(residual), false, mode);
         }
         // (B, T, 3, H, hd) -> (3, B, H, T, hd)
         let qkv = qkv
