@@ -6,6 +6,7 @@ use candle_nn::{Init, VarBuilder};
 
 use super::cpu_conv;
 use super::cpu_kernels;
+use super::im2col;
 use super::linear_kernel::PackedWeight;
 use super::ops::{self, count_flops, OpsMode};
 
@@ -286,14 +287,14 @@ impl Conv2d {
 
 /// Stride-1 "same" convolution (odd square kernel, no bias) as one matmul
 /// of the weight against the input's shifted copies stacked along channels
-/// (im2col from differentiable ops). For training: candle 0.11's conv2d
-/// backward runs the input gradient through its direct conv_transpose2d
-/// kernel, which took about a third of a training step; the backward of
-/// pad, narrow, cat and matmul is gemm and copies.
+/// (im2col: the `im2col` op on the CPU, pad/narrow/cat elsewhere). For
+/// training: candle 0.11's conv2d backward runs the input gradient through
+/// its direct conv_transpose2d kernel, which took about a third of a
+/// training step; the backward of im2col and matmul is gemm and one pass.
 pub fn conv_same_by_matmul(xs: &Tensor, weight: &Tensor) -> Result<Tensor> {
     let (n, in_ch, h, w) = xs.dims4()?;
     let (out_ch, weight_in, k, k_w) = weight.dims4()?;
-    if weight_in != in_ch || k != k_w || k % 2 == 0 {
+    if weight_in != in_ch || k != k_w || k.is_multiple_of(2) {
         candle_core::bail!(
             "conv_same_by_matmul: weight {:?} for input {:?}",
             weight.dims(),
@@ -302,6 +303,8 @@ pub fn conv_same_by_matmul(xs: &Tensor, weight: &Tensor) -> Result<Tensor> {
     }
     let columns = if k == 1 {
         xs.reshape((n, in_ch, h * w))?
+    } else if im2col::applies(xs) {
+        im2col::im2col(xs, k)?
     } else {
         let pad = k / 2;
         let padded = xs.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?;

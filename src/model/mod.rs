@@ -19,6 +19,7 @@ mod encoder;
 mod flash_attention;
 mod flops;
 mod heads;
+mod im2col;
 mod init;
 mod kernel_bench;
 mod layers;
