@@ -4,6 +4,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
+use super::bias_add;
 use super::cpu_conv;
 use super::cpu_kernels;
 use super::im2col;
@@ -19,6 +20,17 @@ fn conv_init(fan_in: usize) -> Init {
         mean: 0.0,
         stdev: (2.0 / fan_in as f64).sqrt(),
     }
+}
+
+/// `xs + bias` along `axis`: the CPU op whose bias gradient is a plain sum
+/// (`bias_add`), candle's broadcast add elsewhere.
+fn channel_bias(xs: &Tensor, bias: &Tensor, axis: usize) -> Result<Tensor> {
+    if bias_add::applies(xs, bias, axis) {
+        return bias_add::add_bias(xs, bias, axis);
+    }
+    let mut shape = vec![1; xs.rank()];
+    shape[axis] = bias.elem_count();
+    xs.broadcast_add(&bias.reshape(shape)?)
 }
 
 /// `y = x W^T + b`; weight (out, in), bias (out).
@@ -95,7 +107,7 @@ impl Module for Linear {
         let rows = xs.elem_count() / in_dim.max(1);
         count_flops(2 * (rows * in_dim * out_dim) as u64);
         let flat = xs.reshape((rows, in_dim))?;
-        let ys = flat.matmul(&self.weight.t()?)?.broadcast_add(&self.bias)?;
+        let ys = channel_bias(&flat.matmul(&self.weight.t()?)?, &self.bias, 1)?;
         let mut out_dims = dims;
         if let Some(last) = out_dims.last_mut() {
             *last = out_dim;
@@ -270,7 +282,7 @@ impl Conv2d {
                         .conv2d(&self.weight, self.padding, self.stride, 1, 1)?
                 };
                 let ys = match &self.bias {
-                    Some(b) => ys.broadcast_add(&b.reshape((1, out_ch, 1, 1))?)?,
+                    Some(b) => channel_bias(&ys, b, 1)?,
                     None => ys,
                 };
                 match residual {
@@ -378,7 +390,7 @@ impl PatchUpsample {
             .reshape((n, h, w, out_ch, k, k))?
             .permute((0, 3, 1, 4, 2, 5))?
             .reshape((n, out_ch, h * k, w * k))?;
-        ys.broadcast_add(&self.bias.reshape((1, out_ch, 1, 1))?)
+        channel_bias(&ys, &self.bias, 1)
     }
 }
 

@@ -10,6 +10,7 @@
 //! training.
 
 mod bench;
+mod bias_add;
 mod config;
 mod cpu_conv;
 mod cpu_kernels;
