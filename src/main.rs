@@ -224,6 +224,17 @@ enum BenchCommand {
         #[arg(long, default_value_t = 20)]
         repeat: usize,
     },
+    /// Seconds per training step of the small preset (forward, backward, AdamW) and the FLOP
+    /// rate that implies, against this machine's f32 matmul rate.
+    #[command(after_help = "Example:\n  rig3r bench train --frames 12 --repeat 5")]
+    Train {
+        /// Frames per training sample (models/default was fine-tuned on 12).
+        #[arg(long, default_value_t = 12)]
+        frames: usize,
+        /// Timed steps after one warm-up step.
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+    },
     /// Demux + JPEG decode throughput against bare JPEG decoding of the same images.
     #[command(after_help = "Example:\n  rig3r bench demux sample-logs/5cam-15s.mcap --repeat 3")]
     Demux {
@@ -492,6 +503,16 @@ fn run(cli: Cli) -> Result<()> {
                 ..Default::default()
             };
             let report = rig3r::model::bench_forward(&options, &candle_core::Device::Cpu)?;
+            println!("{report}");
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Train { frames, repeat }) => {
+            rig3r::model::tune_allocator();
+            let report = rig3r::train::bench::bench_training(
+                &rig3r::model::ModelConfig::small(),
+                frames.max(1),
+                repeat.max(1),
+            )?;
             println!("{report}");
             Ok(())
         }

@@ -16,6 +16,7 @@
 
 pub mod adamw;
 pub mod augment;
+pub mod bench;
 pub mod config;
 pub mod log_source;
 pub mod loss;

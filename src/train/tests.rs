@@ -643,3 +643,17 @@ fn configs_without_no_metadata_probability_read_as_zero() {
     bad.synth.no_metadata_probability = 1.5;
     assert!(bad.validate().is_err());
 }
+
+#[test]
+fn training_bench_reports_step_times_and_rates() {
+    let report = super::bench::bench_training(&tiny(), 3, 2).expect("bench");
+    assert_eq!((report.frames_per_sample, report.steps), (3, 2));
+    assert!(report.min_s > 0.0 && report.min_s <= report.median_s);
+    assert_eq!(
+        report.flops_per_step,
+        3 * crate::model::flops_per_forward(&tiny(), 3).total()
+    );
+    assert!(report.matmul_gflops > 0.0 && report.paired_ratio > 0.0);
+    let text = report.to_string();
+    assert!(text.contains("samples/h") && text.contains("% of matmul"), "{text}");
+}
