@@ -10,6 +10,8 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::cpu_kernels::contiguous_f32;
+
 /// Whether the CPU op runs for `xs` and `bias` on `axis`.
 pub fn applies(xs: &Tensor, bias: &Tensor, axis: usize) -> bool {
     xs.device().is_cpu()
@@ -34,16 +36,6 @@ fn split(dims: &[usize], axis: usize) -> (usize, usize, usize) {
     (outer, dims[axis], inner)
 }
 
-fn f32_values<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(values) = storage else {
-        candle_core::bail!("{op}: f32 input only");
-    };
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&values[start..end]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
-}
-
 struct BiasAdd {
     axis: usize,
 }
@@ -60,8 +52,8 @@ impl CustomOp2 for BiasAdd {
         bias_storage: &CpuStorage,
         bias_layout: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let xs = f32_values(xs_storage, xs_layout, self.name())?;
-        let bias = f32_values(bias_storage, bias_layout, self.name())?;
+        let xs = contiguous_f32(xs_storage, xs_layout, self.name())?;
+        let bias = contiguous_f32(bias_storage, bias_layout, self.name())?;
         let (_, channels, inner) = split(xs_layout.dims(), self.axis);
         if bias.len() != channels {
             candle_core::bail!("{}: {} biases for {channels} channels", self.name(), bias.len());
@@ -101,7 +93,7 @@ impl CustomOp1 for ChannelSum {
     }
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
-        let values = f32_values(storage, layout, self.name())?;
+        let values = contiguous_f32(storage, layout, self.name())?;
         let (_, channels, inner) = split(layout.dims(), self.axis);
         let block = (channels * inner).max(1);
         // Partial sums per run of outer blocks, in f64 so the order of the

@@ -143,7 +143,11 @@ dispatch!(gelu_slice, gelu_body, (input: &[f32], out: &mut [f32]));
 dispatch!(gelu_grad_slice, gelu_grad_body, (input: &[f32], grad: &[f32], out: &mut [f32]));
 
 /// Contiguous f32 values of a CPU storage, or an error.
-fn contiguous_f32<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+pub(super) fn contiguous_f32<'a>(
+    storage: &'a CpuStorage,
+    layout: &Layout,
+    op: &str,
+) -> Result<&'a [f32]> {
     let CpuStorage::F32(values) = storage else {
         candle_core::bail!("{op}: only f32 is supported");
     };

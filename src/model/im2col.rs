@@ -10,6 +10,8 @@
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::cpu_kernels::contiguous_f32;
+
 /// Whether the CPU op runs for `xs`.
 pub fn applies(xs: &Tensor) -> bool {
     xs.device().is_cpu() && xs.dtype() == candle_core::DType::F32 && xs.rank() == 4
@@ -49,16 +51,6 @@ impl Dims {
     }
 }
 
-fn f32_input<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
-    let CpuStorage::F32(values) = storage else {
-        candle_core::bail!("{op}: f32 input only");
-    };
-    match layout.contiguous_offsets() {
-        Some((start, end)) => Ok(&values[start..end]),
-        None => candle_core::bail!("{op}: input is not contiguous"),
-    }
-}
-
 /// One column row: input plane `source` shifted by (dy, dx), zero outside.
 fn shifted_plane(dims: Dims, source: &[f32], dy: usize, dx: usize, row: &mut [f32]) {
     let pad = dims.kernel / 2;
@@ -84,7 +76,7 @@ impl CustomOp1 for Im2Col {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let (n, channels, height, width) = layout.shape().dims4()?;
-        let input = f32_input(storage, layout, self.name())?;
+        let input = contiguous_f32(storage, layout, self.name())?;
         let k = self.kernel;
         let dims = Dims {
             channels,
@@ -142,7 +134,7 @@ impl CustomOp1 for Col2Im {
         if rows != k * k * dims.channels || plane != dims.plane() {
             candle_core::bail!("{}: columns {:?} do not match", self.name(), layout.dims());
         }
-        let columns = f32_input(storage, layout, self.name())?;
+        let columns = contiguous_f32(storage, layout, self.name())?;
         let mut out = vec![0f32; n * dims.channels * plane];
         if plane > 0 {
             out.par_chunks_mut(plane).enumerate().for_each(|(index, target)| {

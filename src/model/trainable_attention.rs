@@ -48,13 +48,7 @@ impl CustomOp1 for TrainableAttention {
 
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let (batch, tokens, three_dim) = layout.shape().dims3()?;
-        let input = match storage {
-            CpuStorage::F32(values) => match layout.contiguous_offsets() {
-                Some((start, end)) => &values[start..end],
-                None => candle_core::bail!("{}: input is not contiguous", self.name()),
-            },
-            _ => candle_core::bail!("{}: f32 input only", self.name()),
-        };
+        let input = cpu_kernels::contiguous_f32(storage, layout, self.name())?;
         let qkv = Tensor::from_slice(input, (batch, tokens, three_dim), &candle_core::Device::Cpu)?;
         let Some(out) = cpu_kernels::attention_from_qkv(&qkv, self.heads)? else {
             candle_core::bail!("{}: the CPU kernel does not apply", self.name());
