@@ -56,7 +56,11 @@ impl CustomOp2 for BiasAdd {
         let bias = contiguous_f32(bias_storage, bias_layout, self.name())?;
         let (_, channels, inner) = split(xs_layout.dims(), self.axis);
         if bias.len() != channels {
-            candle_core::bail!("{}: {} biases for {channels} channels", self.name(), bias.len());
+            candle_core::bail!(
+                "{}: {} biases for {channels} channels",
+                self.name(),
+                bias.len()
+            );
         }
         let mut out = xs.to_vec();
         let block = (channels * inner).max(1);
@@ -170,7 +174,9 @@ mod tests {
                 .expect("reference");
             assert_eq!(max_abs_diff(&ours, &reference), 0.0);
             let probe = Tensor::from_vec(
-                (0..len).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect(),
+                (0..len)
+                    .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+                    .collect(),
                 dims.as_slice(),
                 &device,
             )

@@ -960,9 +960,13 @@ mod tests {
         // Wide range (saturated tails too), odd length for the tails of
         // the vector loops and the parallel chunks.
         let len = 40_001;
-        let values: Vec<f32> = (0..len).map(|i| (i as f32 / len as f32 - 0.5) * 16.0).collect();
+        let values: Vec<f32> = (0..len)
+            .map(|i| (i as f32 / len as f32 - 0.5) * 16.0)
+            .collect();
         let xs = candle_core::Var::from_vec(values, len, &Device::Cpu).expect("xs");
-        let probe: Vec<f32> = (0..len).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
+        let probe: Vec<f32> = (0..len)
+            .map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0)
+            .collect();
         let probe = Tensor::from_vec(probe, len, &Device::Cpu).expect("probe");
         let ours = trainable_gelu(xs.as_tensor()).expect("gelu").expect("cpu");
         let reference = xs.as_tensor().gelu().expect("candle gelu");
@@ -980,7 +984,11 @@ mod tests {
         };
         let (ours, reference) = (gradient(&ours), gradient(&reference));
         // candle's backward rounds its constants to 6 digits.
-        assert!(max_diff(&ours, &reference) < 1e-4, "{}", max_diff(&ours, &reference));
+        assert!(
+            max_diff(&ours, &reference) < 1e-4,
+            "{}",
+            max_diff(&ours, &reference)
+        );
         assert!(max_diff(&reference, &reference.zeros_like().expect("zeros")) > 0.5);
     }
 }

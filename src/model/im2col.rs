@@ -88,12 +88,14 @@ impl CustomOp1 for Im2Col {
         let mut out = vec![0f32; n * k * k * channels * plane];
         if plane > 0 {
             // Row r of image i: kernel offset (dy, dx) = divmod(r / C, k), channel r % C.
-            out.par_chunks_mut(plane).enumerate().for_each(|(row, values)| {
-                let (image, r) = (row / (k * k * channels), row % (k * k * channels));
-                let (offset, c) = (r / channels, r % channels);
-                let source = &input[(image * channels + c) * plane..][..plane];
-                shifted_plane(dims, source, offset / k, offset % k, values);
-            });
+            out.par_chunks_mut(plane)
+                .enumerate()
+                .for_each(|(row, values)| {
+                    let (image, r) = (row / (k * k * channels), row % (k * k * channels));
+                    let (offset, c) = (r / channels, r % channels);
+                    let source = &input[(image * channels + c) * plane..][..plane];
+                    shifted_plane(dims, source, offset / k, offset % k, values);
+                });
         }
         Ok((
             CpuStorage::F32(out),
@@ -137,26 +139,28 @@ impl CustomOp1 for Col2Im {
         let columns = contiguous_f32(storage, layout, self.name())?;
         let mut out = vec![0f32; n * dims.channels * plane];
         if plane > 0 {
-            out.par_chunks_mut(plane).enumerate().for_each(|(index, target)| {
-                let (image, c) = (index / dims.channels, index % dims.channels);
-                for dy in 0..k {
-                    let (y0, y1) = dims.valid(dy, dims.height);
-                    for dx in 0..k {
-                        let (x0, x1) = dims.valid(dx, dims.width);
-                        let row = (image * k * k + dy * k + dx) * dims.channels + c;
-                        let column = &columns[row * plane..][..plane];
-                        for y in y0..y1 {
-                            let sy = y + dy - pad;
-                            let start = sy * dims.width + x0 + dx - pad;
-                            let target = &mut target[start..start + (x1 - x0)];
-                            let source = &column[y * dims.width + x0..y * dims.width + x1];
-                            for (t, s) in target.iter_mut().zip(source) {
-                                *t += s;
+            out.par_chunks_mut(plane)
+                .enumerate()
+                .for_each(|(index, target)| {
+                    let (image, c) = (index / dims.channels, index % dims.channels);
+                    for dy in 0..k {
+                        let (y0, y1) = dims.valid(dy, dims.height);
+                        for dx in 0..k {
+                            let (x0, x1) = dims.valid(dx, dims.width);
+                            let row = (image * k * k + dy * k + dx) * dims.channels + c;
+                            let column = &columns[row * plane..][..plane];
+                            for y in y0..y1 {
+                                let sy = y + dy - pad;
+                                let start = sy * dims.width + x0 + dx - pad;
+                                let target = &mut target[start..start + (x1 - x0)];
+                                let source = &column[y * dims.width + x0..y * dims.width + x1];
+                                for (t, s) in target.iter_mut().zip(source) {
+                                    *t += s;
+                                }
                             }
                         }
                     }
-                }
-            });
+                });
         }
         Ok((
             CpuStorage::F32(out),
@@ -212,7 +216,11 @@ mod tests {
             let ours = im2col(xs.as_tensor(), k).expect("im2col");
             let reference = composed(xs.as_tensor(), k);
             assert_eq!(ours.dims(), reference.dims());
-            assert_eq!(max_abs_diff(&ours, &reference), 0.0, "k {k}: columns differ");
+            assert_eq!(
+                max_abs_diff(&ours, &reference),
+                0.0,
+                "k {k}: columns differ"
+            );
             let probe: Vec<f32> = (0..ours.elem_count())
                 .map(|i| (i * 104_729 % 97) as f32 / 97.0 - 0.5)
                 .collect();
@@ -224,7 +232,10 @@ mod tests {
                 grads.get(xs.as_tensor()).expect("gradient").clone()
             };
             let (ours, reference) = (gradient(ours), gradient(reference));
-            assert!(max_abs_diff(&ours, &reference) < 1e-5, "k {k}: gradients differ");
+            assert!(
+                max_abs_diff(&ours, &reference) < 1e-5,
+                "k {k}: gradients differ"
+            );
             assert!(max_abs_diff(&reference, &reference.zeros_like().expect("zeros")) > 0.1);
         }
     }

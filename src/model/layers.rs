@@ -319,7 +319,9 @@ pub fn conv_same_by_matmul(xs: &Tensor, weight: &Tensor) -> Result<Tensor> {
         im2col::im2col(xs, k)?
     } else {
         let pad = k / 2;
-        let padded = xs.pad_with_zeros(2, pad, pad)?.pad_with_zeros(3, pad, pad)?;
+        let padded = xs
+            .pad_with_zeros(2, pad, pad)?
+            .pad_with_zeros(3, pad, pad)?;
         let mut shifted = Vec::with_capacity(k * k);
         for dy in 0..k {
             let rows = padded.narrow(2, dy, h)?;

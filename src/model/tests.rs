@@ -449,8 +449,8 @@ fn conv_by_matmul_matches_candle_conv2d_and_its_gradients() {
     use candle_core::Var;
     let device = Device::Cpu;
     for (in_ch, out_ch, k, h, w) in [(3, 5, 3, 7, 6), (4, 2, 1, 5, 5), (2, 3, 5, 6, 9)] {
-        let xs = Var::from_vec(pattern(2 * in_ch * h * w, k), (2, in_ch, h, w), &device)
-            .expect("input");
+        let xs =
+            Var::from_vec(pattern(2 * in_ch * h * w, k), (2, in_ch, h, w), &device).expect("input");
         let weight = Var::from_vec(
             pattern(out_ch * in_ch * k * k, 3 + k)
                 .iter()
@@ -460,8 +460,8 @@ fn conv_by_matmul_matches_candle_conv2d_and_its_gradients() {
             &device,
         )
         .expect("weight");
-        let ours = super::layers::conv_same_by_matmul(xs.as_tensor(), weight.as_tensor())
-            .expect("ours");
+        let ours =
+            super::layers::conv_same_by_matmul(xs.as_tensor(), weight.as_tensor()).expect("ours");
         let candle = xs
             .as_tensor()
             .conv2d(weight.as_tensor(), k / 2, 1, 1, 1)
@@ -469,8 +469,8 @@ fn conv_by_matmul_matches_candle_conv2d_and_its_gradients() {
         assert!(max_abs_diff(&ours, &candle) < 1e-5, "k {k}: outputs differ");
         // A loss that weights every output differently, so a permuted
         // gradient cannot pass.
-        let probe = Tensor::from_vec(pattern(ours.elem_count(), 11), ours.dims(), &device)
-            .expect("probe");
+        let probe =
+            Tensor::from_vec(pattern(ours.elem_count(), 11), ours.dims(), &device).expect("probe");
         let our_grads = (ours * &probe)
             .expect("mul")
             .sum_all()

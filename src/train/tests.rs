@@ -655,5 +655,8 @@ fn training_bench_reports_step_times_and_rates() {
     );
     assert!(report.matmul_gflops > 0.0 && report.paired_ratio > 0.0);
     let text = report.to_string();
-    assert!(text.contains("samples/h") && text.contains("% of matmul"), "{text}");
+    assert!(
+        text.contains("samples/h") && text.contains("% of matmul"),
+        "{text}"
+    );
 }
