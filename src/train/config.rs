@@ -102,6 +102,14 @@ pub struct SynthSampleConfig {
     /// samples stay exactly as before.
     #[serde(default)]
     pub no_metadata_probability: f64,
+    /// Fewest frames of a sample: each sample's frame count is drawn
+    /// uniformly from `min_frames..=frames_per_sample`, so that short
+    /// windows (pairs of overlapping cameras) are in the mix. 0 (the
+    /// default, and what configs without the field get) keeps every sample
+    /// at `frames_per_sample` and draws nothing, so their samples stay
+    /// exactly as before.
+    #[serde(default)]
+    pub min_frames: usize,
 }
 
 impl Default for SynthSampleConfig {
@@ -116,6 +124,7 @@ impl Default for SynthSampleConfig {
             max_stride: 4,
             max_source_scale: 2.0,
             no_metadata_probability: 0.0,
+            min_frames: 0,
         }
     }
 }
@@ -185,6 +194,12 @@ impl TrainConfig {
             return fail(format!(
                 "label_range {} is smaller than frames_per_sample {} (labels do not repeat)",
                 self.synth.label_range, self.frames_per_sample
+            ));
+        }
+        if self.synth.min_frames > self.frames_per_sample {
+            return fail(format!(
+                "min_frames {} is larger than frames_per_sample {}",
+                self.synth.min_frames, self.frames_per_sample
             ));
         }
         if !(0.0..=1.0).contains(&self.synth.metadata_dropout) {

@@ -18,8 +18,8 @@ use nalgebra::Point3;
 use super::augment::augment_image;
 use super::config::SynthSampleConfig;
 use super::sample::{
-    shuffle, shuffle_and_assemble, window_slots, RenderedFrame, RenderedWindow, SampleFrame,
-    SampleSource, SynthSource, TrainingSample,
+    sample_frame_count, shuffle, shuffle_and_assemble, window_slots, RenderedFrame, RenderedWindow,
+    SampleFrame, SampleSource, SynthSource, TrainingSample,
 };
 use super::TrainError;
 use crate::camera::Intrinsics;
@@ -258,7 +258,7 @@ impl LogSource {
         let others: Vec<usize> = (0..log.cameras.len())
             .filter(|&c| c != log.reference && !log.cameras[c].frames.is_empty())
             .collect();
-        let frames = self.frames_per_sample;
+        let frames = sample_frame_count(rng, &self.config, self.frames_per_sample);
         let camera_count = 1 + (rng.next_u64() % (others.len() + 1).min(frames) as u64) as usize;
         let mut chosen = vec![log.reference];
         let mut pool = others;

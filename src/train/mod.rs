@@ -37,7 +37,7 @@ pub use log_source::{LogSource, MixedSource};
 pub use loss::{compute_losses, LossValues, Losses, Targets};
 pub use run::{run_training, StepProgress, TrainFlags, TrainOptions, TrainSummary};
 pub use sample::{SampleSource, SynthSource, TrainingSample};
-pub use trainer::{CheckpointState, StepRecord, Trainer};
+pub use trainer::{CheckpointState, SampleMix, StepRecord, Trainer};
 
 use crate::model::ModelError;
 use crate::rig::RigError;

@@ -17,7 +17,7 @@ use super::plot::write_loss_plot;
 use super::sample::{SampleSource, SynthSource, TrainingSample};
 use super::trainer::{
     checkpoint_name, list_checkpoints, read_checkpoint_state, resolve_checkpoint, samples_for_step,
-    StepRecord, Trainer,
+    SampleMix, StepRecord, Trainer,
 };
 use super::TrainError;
 use crate::model::ModelConfig;
@@ -70,7 +70,8 @@ fn io_error(path: &Path, source: std::io::Error) -> TrainError {
 }
 
 /// Rows of an existing loss.csv up to `max_step` (a resumed run rewrites
-/// the rest); malformed rows are skipped.
+/// the rest); malformed rows are skipped. Rows of files written before the
+/// sample-mix columns (8 fields) are kept, without a mix.
 fn read_loss_csv(path: &Path, max_step: u64) -> Vec<StepRecord> {
     let Ok(text) = std::fs::read_to_string(path) else {
         return Vec::new();
@@ -78,14 +79,26 @@ fn read_loss_csv(path: &Path, max_step: u64) -> Vec<StepRecord> {
     text.lines()
         .skip(1)
         .filter_map(|line| {
-            let f: Vec<f64> = line
-                .split(',')
-                .map(|v| v.trim().parse::<f64>())
-                .collect::<Result<_, _>>()
-                .ok()?;
-            if f.len() != 8 {
+            let fields: Vec<&str> = line.split(',').map(str::trim).collect();
+            if fields.len() != 8 && fields.len() != 12 {
                 return None;
             }
+            let f: Vec<f64> = fields[..8]
+                .iter()
+                .map(|v| v.parse::<f64>())
+                .collect::<Result<_, _>>()
+                .ok()?;
+            let counts: Option<Vec<u32>> =
+                fields[8..].iter().map(|v| v.parse::<u32>().ok()).collect();
+            let samples = match counts.as_deref() {
+                Some([frames, kept_camera, kept_time, kept_rig]) => Some(SampleMix {
+                    frames: *frames,
+                    kept_camera: *kept_camera,
+                    kept_time: *kept_time,
+                    kept_rig: *kept_rig,
+                }),
+                _ => None,
+            };
             Some(StepRecord {
                 step: f[0] as u64,
                 lr: f[1],
@@ -97,6 +110,7 @@ fn read_loss_csv(path: &Path, max_step: u64) -> Vec<StepRecord> {
                 },
                 grad_norm: f[6],
                 seconds: f[7],
+                samples,
             })
         })
         .filter(|r| r.step <= max_step)

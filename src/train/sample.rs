@@ -183,6 +183,21 @@ pub fn window_slots(
     slots
 }
 
+/// Frames of one sample: `frames_per_sample`, or a uniform draw from
+/// `config.min_frames..=frames_per_sample` when `min_frames` is set (drawn
+/// only then, so that configs without it see the same samples).
+pub fn sample_frame_count(
+    rng: &mut Rng,
+    config: &SynthSampleConfig,
+    frames_per_sample: usize,
+) -> usize {
+    let min = config.min_frames;
+    if min == 0 || min >= frames_per_sample {
+        return frames_per_sample;
+    }
+    min + (rng.next_u64() % (frames_per_sample - min + 1) as u64) as usize
+}
+
 /// Synthetic training windows rendered with the procedural street scene.
 #[derive(Debug, Clone)]
 pub struct SynthSource {
@@ -228,7 +243,7 @@ impl SynthSource {
         }
 
         // Camera subset: the front (reference) camera always, others at random.
-        let frames = self.frames_per_sample;
+        let frames = sample_frame_count(rng, cfg, self.frames_per_sample);
         let camera_count = 1 + (rng.next_u64() % cameras.len().min(frames) as u64) as usize;
         let mut chosen = vec![0usize];
         chosen.extend(

@@ -324,6 +324,32 @@ fn targets_follow_the_reordering() {
 }
 
 #[test]
+fn min_frames_draws_every_count_in_its_range_and_only_when_set() {
+    let mut config = tiny_config(5);
+    let fixed = source(&config);
+    config.synth.min_frames = 2;
+    let varied = source(&config);
+    let mut seen = [0usize; 6];
+    for step in 0..40 {
+        let n = varied.sample(5, step, 0).expect("sample").frame_count();
+        assert!((2..=5).contains(&n), "{n} frames");
+        seen[n] += 1;
+    }
+    assert!(seen[2..].iter().all(|&c| c > 0), "counts seen: {seen:?}");
+    // Unset (0) or at frames_per_sample: every sample has all its frames.
+    config.synth.min_frames = 5;
+    let at_max = source(&config);
+    for step in 0..3 {
+        let a = fixed.sample(5, step, 0).expect("sample");
+        let b = at_max.sample(5, step, 0).expect("sample");
+        assert_eq!(a.frame_count(), 5);
+        assert_eq!(a.images, b.images, "no extra draw when the range is empty");
+    }
+    config.synth.min_frames = 6;
+    assert!(config.validate().is_err());
+}
+
+#[test]
 fn labels_dropout_and_shuffle_respect_the_invariants() {
     let config = tiny_config(5);
     let source = source(&config);
@@ -462,10 +488,40 @@ fn run_writes_outputs_and_resumes_the_csv() {
     let csv2 = std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv");
     let rows: Vec<&str> = csv2.lines().collect();
     assert_eq!(rows.len(), 5);
-    let strip_time = |row: &str| row.rsplit_once(',').map(|(a, _)| a.to_string());
+    // Every column but the wall time (index 7) is recomputed or kept.
+    let strip_time = |row: &str| {
+        let mut fields: Vec<&str> = row.split(',').collect();
+        fields.remove(7);
+        fields.join(",")
+    };
     for (old, new) in csv.lines().zip(&rows) {
         assert_eq!(strip_time(old), strip_time(new));
     }
+    // The sample mix: 2 frames per step, each field kept by 0 or 1 sample.
+    for row in &rows[1..] {
+        let fields: Vec<&str> = row.split(',').collect();
+        assert_eq!(fields.len(), 12, "{row}");
+        assert_eq!(fields[8], "2", "{row}");
+        assert!(fields[9..].iter().all(|f| *f == "0" || *f == "1"), "{row}");
+    }
+
+    // A loss.csv from before the sample-mix columns keeps its rows on resume.
+    let old_rows: Vec<String> = rows[..4]
+        .iter()
+        .map(|row| row.split(',').take(8).collect::<Vec<_>>().join(","))
+        .collect();
+    std::fs::write(dir.path().join(LOSS_CSV), old_rows.join("\n") + "\n").expect("write");
+    let resumed_again = TrainOptions {
+        resume: Some(dir.path().join(checkpoint_name(3))),
+        steps: Some(4),
+        ..resumed
+    };
+    run_training(&resumed_again, |_| {}).expect("resume");
+    let csv3 = std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv");
+    let rows3: Vec<&str> = csv3.lines().collect();
+    assert_eq!(rows3.len(), 5);
+    assert!(rows3[1].ends_with(",,,,"), "{}", rows3[1]);
+    assert_eq!(strip_time(rows3[4]), strip_time(rows[4]));
 }
 
 #[test]

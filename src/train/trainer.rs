@@ -24,7 +24,7 @@ use super::config::TrainConfig;
 use super::loss::{compute_losses, LossValues, Targets};
 use super::sample::{SampleSource, TrainingSample};
 use super::TrainError;
-use crate::model::{ModelConfig, OpsMode, Rig3r, CONFIG_FILE, WEIGHTS_FILE};
+use crate::model::{FrameMetadata, ModelConfig, OpsMode, Rig3r, CONFIG_FILE, WEIGHTS_FILE};
 
 pub const CHECKPOINT_STATE_FILE: &str = "state.json";
 pub const CHECKPOINT_TENSORS_FILE: &str = "state.safetensors";
@@ -59,14 +59,55 @@ pub struct StepRecord {
     pub grad_norm: f64,
     /// Wall time of forward, backward and update.
     pub seconds: f64,
+    /// What the step's samples were; `None` in rows of loss.csv files
+    /// written before these columns existed.
+    pub samples: Option<SampleMix>,
+}
+
+/// Frames and kept metadata of one step's samples, so that loss.csv can be
+/// split by metadata setting (e.g. the pose loss of samples without a rig
+/// raymap, the Unstr-like case).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct SampleMix {
+    /// Frames over all samples of the step.
+    pub frames: u32,
+    /// Samples that kept the camera id, the time, the rig raymap.
+    pub kept_camera: u32,
+    pub kept_time: u32,
+    pub kept_rig: u32,
+}
+
+impl SampleMix {
+    pub fn of(samples: &[TrainingSample]) -> Self {
+        let kept = |has: fn(&FrameMetadata) -> bool| {
+            samples
+                .iter()
+                .filter(|s| s.metadata.first().is_some_and(has))
+                .count() as u32
+        };
+        Self {
+            frames: samples.iter().map(|s| s.frame_count() as u32).sum(),
+            kept_camera: kept(|m| m.camera_id.is_some()),
+            kept_time: kept(|m| m.time_s.is_some()),
+            kept_rig: kept(|m| m.rig_raymap.is_some()),
+        }
+    }
 }
 
 impl StepRecord {
-    pub const CSV_HEADER: &'static str = "step,lr,total,pointmap,pose,rig,grad_norm,seconds";
+    pub const CSV_HEADER: &'static str =
+        "step,lr,total,pointmap,pose,rig,grad_norm,seconds,frames,kept_camera,kept_time,kept_rig";
 
     pub fn csv_row(&self) -> String {
+        let samples = match &self.samples {
+            Some(m) => format!(
+                "{},{},{},{}",
+                m.frames, m.kept_camera, m.kept_time, m.kept_rig
+            ),
+            None => ",,,".to_string(),
+        };
         format!(
-            "{},{:e},{},{},{},{},{},{:.4}",
+            "{},{:e},{},{},{},{},{},{:.4},{samples}",
             self.step,
             self.lr,
             self.loss.total,
@@ -307,6 +348,7 @@ impl Trainer {
             loss,
             grad_norm: stats.grad_norm,
             seconds: started.elapsed().as_secs_f64(),
+            samples: Some(SampleMix::of(samples)),
         })
     }
 
