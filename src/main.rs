@@ -162,7 +162,7 @@ enum Command {
     Bench(BenchCommand),
     /// Train Rig3R on synthetic rig windows rendered on the fly (paper §3.4 losses).
     #[command(
-        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/ft --resume models/default/checkpoint --train-config ft.json --steps 8000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv, OUT/loss.png and OUT/model/\n(config.json + model.safetensors, for `rig3r process --model`). Scene seeds 1000.. are\ntrained on; 0..100 are held out for evaluation."
+        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/ft --resume models/default/checkpoint --train-config ft.json --steps 8000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv (per step: lr, loss terms, gradient\nnorm, seconds, frames and how many samples kept camera id, time, rig raymap), OUT/loss.png\nand OUT/model/ (config.json + model.safetensors, for `rig3r process --model`). Scene seeds\n1000.. are trained on; 0..100 are held out for evaluation."
     )]
     Train {
         /// Run directory.
