@@ -313,14 +313,34 @@ pub(super) fn attention_from_qkv_with(
         return Ok(None);
     }
     let (batch, tokens, three_dim) = qkv.dims3()?;
-    let dim = three_dim / 3;
-    let head_dim = dim / heads;
     let qkv = qkv.contiguous()?;
     let (storage, layout) = qkv.storage_and_layout();
     let candle_core::Storage::Cpu(cpu) = &*storage else {
         return Ok(None);
     };
     let input = contiguous_f32(cpu, layout, "rig3r-attention")?;
+    let out = attention_on_slice(input, batch, tokens, heads, path);
+    drop(storage);
+    Ok(Some(Tensor::from_vec(
+        out,
+        (batch, tokens, three_dim / 3),
+        qkv.device(),
+    )?))
+}
+
+/// Attention over a contiguous (B, T, 3D) qkv buffer: the (B, T, D) output.
+/// The slice-level entry lets a `CustomOp` forward run it on its input
+/// storage without wrapping it in a tensor and copying the result back.
+pub(super) fn attention_on_slice(
+    input: &[f32],
+    batch: usize,
+    tokens: usize,
+    heads: usize,
+    path: AttentionPath,
+) -> Vec<f32> {
+    let three_dim = input.len() / (batch * tokens).max(1);
+    let dim = three_dim / 3;
+    let head_dim = dim / heads;
     let mut out = vec![0f32; batch * tokens * dim];
     #[cfg(target_arch = "x86_64")]
     {
@@ -331,12 +351,7 @@ pub(super) fn attention_from_qkv_with(
         };
         if fused && super::flash_attention::handles(head_dim) {
             super::flash_attention::attention(input, batch, tokens, heads, head_dim, &mut out);
-            drop(storage);
-            return Ok(Some(Tensor::from_vec(
-                out,
-                (batch, tokens, dim),
-                qkv.device(),
-            )?));
+            return out;
         }
     }
     #[cfg(not(target_arch = "x86_64"))]
@@ -428,12 +443,7 @@ pub(super) fn attention_from_qkv_with(
             }
         },
     );
-    drop(storage);
-    Ok(Some(Tensor::from_vec(
-        out,
-        (batch, tokens, dim),
-        qkv.device(),
-    )?))
+    out
 }
 
 /// A read guard on a contiguous f32 CPU tensor's values.

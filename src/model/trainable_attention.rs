@@ -49,12 +49,17 @@ impl CustomOp1 for TrainableAttention {
     fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
         let (batch, tokens, three_dim) = layout.shape().dims3()?;
         let input = cpu_kernels::contiguous_f32(storage, layout, self.name())?;
-        let qkv = Tensor::from_slice(input, (batch, tokens, three_dim), &candle_core::Device::Cpu)?;
-        let Some(out) = cpu_kernels::attention_from_qkv(&qkv, self.heads)? else {
-            candle_core::bail!("{}: the CPU kernel does not apply", self.name());
-        };
-        let values = out.flatten_all()?.to_vec1::<f32>()?;
-        Ok((CpuStorage::F32(values), out.shape().clone()))
+        let out = cpu_kernels::attention_on_slice(
+            input,
+            batch,
+            tokens,
+            self.heads,
+            cpu_kernels::AttentionPath::Auto,
+        );
+        Ok((
+            CpuStorage::F32(out),
+            Shape::from((batch, tokens, three_dim / 3)),
+        ))
     }
 
     fn bwd(&self, qkv: &Tensor, out: &Tensor, grad_out: &Tensor) -> Result<Option<Tensor>> {
