@@ -137,6 +137,9 @@ macro_rules! dispatch {
     };
 }
 
+// Sibling modules (the training ops) build their row kernels with it too.
+pub(super) use dispatch;
+
 dispatch!(softmax_row, softmax_row_body, (row: &mut [f32]));
 dispatch!(exp_row, exp_row_body, (row: &mut [f32]) -> f32);
 dispatch!(gelu_slice, gelu_body, (input: &[f32], out: &mut [f32]));
@@ -676,15 +679,21 @@ pub fn layer_norm(xs: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resu
     if w.len() != dim || b.len() != dim {
         candle_core::bail!("layer_norm: weight has {} values, rows have {dim}", w.len());
     }
-    let chunk = (16_384 / dim).max(1) * dim;
-    let out = par_zeroed(x.len(), chunk, |index, o| {
-        let i = &x[index * chunk..][..o.len()];
-        for (o, i) in o.chunks_mut(dim).zip(i.chunks(dim)) {
-            layer_norm_row(i, w, b, eps as f32, o);
-        }
-    });
+    let out = layer_norm_rows(x, w, b, eps as f32);
     drop((xv, wv, bv));
     Ok(Some(Tensor::from_vec(out, xs.dims(), xs.device())?))
+}
+
+/// Layer norm of each `weight.len()`-long row of `x`, in parallel chunks.
+pub(super) fn layer_norm_rows(x: &[f32], weight: &[f32], bias: &[f32], eps: f32) -> Vec<f32> {
+    let dim = weight.len().max(1);
+    let chunk = (16_384 / dim).max(1) * dim;
+    par_zeroed(x.len(), chunk, |index, o| {
+        let i = &x[index * chunk..][..o.len()];
+        for (o, i) in o.chunks_mut(dim).zip(i.chunks(dim)) {
+            layer_norm_row(i, weight, bias, eps, o);
+        }
+    })
 }
 
 /// Mean over the token axis of (N, P, C) -> (N, C). candle's reduce over

@@ -30,6 +30,7 @@ mod ops;
 mod par_buffer;
 mod rig3r;
 mod trainable_attention;
+mod trainable_layer_norm;
 mod transformer;
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use std::cell::Cell;
 
 use candle_core::{DType, Result, Tensor, D};
 
-use super::cpu_kernels;
+use super::{cpu_kernels, trainable_layer_norm};
 
 /// Which kernels the forward pass uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
@@ -48,6 +48,9 @@ pub fn layer_norm(
 ) -> Result<Tensor> {
     match mode {
         OpsMode::Fused => candle_nn::ops::layer_norm(&xs.contiguous()?, weight, bias, eps as f32),
+        OpsMode::Differentiable if trainable_layer_norm::applies(xs, weight, bias) => {
+            trainable_layer_norm::layer_norm(xs, weight, bias, eps)
+        }
         OpsMode::Differentiable => candle_nn::ops::layer_norm_slow(xs, weight, bias, eps as f32),
     }
 }
