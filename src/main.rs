@@ -132,7 +132,7 @@ enum Command {
     /// Score Rig3R against the ground truth of held-out logs: the paper's pose, pointmap,
     /// metadata-ablation and rig-discovery tables.
     #[command(
-        after_help = "Examples:\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..7; train on seeds >= 1000."
+        after_help = "Examples:\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..13; train on seeds >= 1000."
     )]
     Eval {
         /// Logs with ground truth (ego poses, extrinsics, calibration; lidar for the pointmap table).

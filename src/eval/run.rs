@@ -110,9 +110,12 @@ pub struct HeldOutLog {
     pub role: LogRole,
 }
 
-/// The fixed held-out set, seeds 0..7: four 5-camera logs for the pose and
-/// pointmap tables (and discovery), and 1-, 3- and 7-camera logs for rig
-/// discovery, each [`HELD_OUT_DURATION_S`] at [`HELD_OUT_FPS`].
+/// The fixed held-out set, seeds 0..13: four 5-camera logs for the pose and
+/// pointmap tables (and discovery), and three 1-, 3- and 7-camera logs each
+/// for rig discovery, each [`HELD_OUT_DURATION_S`] at [`HELD_OUT_FPS`].
+/// Seeds 7..13 (two more logs per discovery rig) came later than 0..7, so
+/// that a rig-ID percentage rests on more than one window; the earlier logs
+/// are unchanged.
 pub fn held_out_set() -> Vec<HeldOutLog> {
     let both = LogRole {
         pose: true,
@@ -133,6 +136,16 @@ pub fn held_out_set() -> Vec<HeldOutLog> {
     logs.push((RigPreset::Mono, TrajectoryKind::Curve, discovery));
     logs.push((RigPreset::Front3, TrajectoryKind::LaneChange, discovery));
     logs.push((RigPreset::Seven, TrajectoryKind::Curve, discovery));
+    for (rig, trajectory) in [
+        (RigPreset::Mono, TrajectoryKind::LaneChange),
+        (RigPreset::Mono, TrajectoryKind::StopAndGo),
+        (RigPreset::Front3, TrajectoryKind::Curve),
+        (RigPreset::Front3, TrajectoryKind::Straight),
+        (RigPreset::Seven, TrajectoryKind::LaneChange),
+        (RigPreset::Seven, TrajectoryKind::Straight),
+    ] {
+        logs.push((rig, trajectory, discovery));
+    }
     logs.into_iter()
         .enumerate()
         .map(|(seed, (rig, trajectory, role))| HeldOutLog {
@@ -1040,4 +1053,41 @@ pub fn run_cli(
         print!("{report}");
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn held_out_set_has_distinct_seeds_below_training_and_three_logs_per_discovery_rig() {
+        let set = held_out_set();
+        let mut seeds: Vec<u64> = set.iter().map(|l| l.config.seed).collect();
+        seeds.sort_unstable();
+        seeds.dedup();
+        assert_eq!(seeds.len(), set.len(), "seeds repeat");
+        assert!(seeds.iter().all(|&s| s < TRAINING_MIN_SEED));
+        // Tests look logs up by rig and trajectory: each pair once.
+        for (i, a) in set.iter().enumerate() {
+            for b in &set[i + 1..] {
+                assert!(
+                    (a.config.rig, a.config.trajectory) != (b.config.rig, b.config.trajectory),
+                    "{} and {} share rig and trajectory",
+                    a.file_name,
+                    b.file_name
+                );
+            }
+        }
+        let discovery_logs = |rig: RigPreset| {
+            set.iter()
+                .filter(|l| l.config.rig == rig && l.role.discovery)
+                .count()
+        };
+        for rig in [RigPreset::Mono, RigPreset::Front3, RigPreset::Seven] {
+            assert_eq!(discovery_logs(rig), 3, "{rig}");
+        }
+        assert_eq!(set.iter().filter(|l| l.role.pose).count(), 4);
+        // The first seven are the original set, unchanged in name.
+        assert_eq!(set[6].file_name, "heldout-6-7cam-curve.mcap");
+    }
 }
