@@ -176,8 +176,28 @@ pub struct PoseMetrics {
     pub rra5: f64,
     pub rta5: f64,
     pub maa30: f64,
+    /// Median relative rotation error over the pairs (degrees): unlike the
+    /// thresholded scores it moves while errors are still above 15 degrees,
+    /// so training runs show progress on it first.
+    #[serde(default)]
+    pub rotation_error_median_deg: f64,
     /// Number of frame pairs scored.
     pub pairs: usize,
+}
+
+/// Median of finite values (mean of the middle two for an even count).
+fn median(values: impl Iterator<Item = f64>) -> f64 {
+    let mut values: Vec<f64> = values.filter(|v| v.is_finite()).collect();
+    if values.is_empty() {
+        return f64::NAN;
+    }
+    values.sort_by(|a, b| a.total_cmp(b));
+    let mid = values.len() / 2;
+    if values.len() % 2 == 1 {
+        values[mid]
+    } else {
+        (values[mid - 1] + values[mid]) / 2.0
+    }
 }
 
 /// Pose metrics from per-pair errors (see [`pose_pair_errors`]).
@@ -197,6 +217,7 @@ pub fn pose_metrics_from_errors(pair_errors: &[(f64, f64)]) -> Result<PoseMetric
         rra5: accuracy_at(rotations(), 5.0),
         rta5: accuracy_at(translations(), 5.0),
         maa30: maa(pair_errors, 30),
+        rotation_error_median_deg: median(rotations()),
         pairs: pair_errors.len(),
     })
 }
@@ -557,6 +578,7 @@ mod tests {
         ] {
             assert!((value - 100.0).abs() < 1e-12, "{metrics:?}");
         }
+        assert!(metrics.rotation_error_median_deg.abs() < 1e-9);
     }
 
     #[test]
@@ -623,6 +645,11 @@ mod tests {
         let errors = [(0.5, 0.1), (1.0, 2.5), (29.5, 3.0), (45.0, 0.0)];
         let expected = (2.0 * 25.0 + 27.0 * 50.0 + 75.0) / 30.0;
         assert!((maa(&errors, 30) - expected).abs() < 1e-12);
+        // Rotation errors 0.5, 1.0, 29.5, 45: median (1.0 + 29.5) / 2.
+        let metrics = pose_metrics_from_errors(&errors).unwrap();
+        assert!((metrics.rotation_error_median_deg - 15.25).abs() < 1e-12);
+        let odd = pose_metrics_from_errors(&errors[..3]).unwrap();
+        assert!((odd.rotation_error_median_deg - 1.0).abs() < 1e-12);
         // 30 exactly counts at the last threshold, like numpy's last bin.
         assert!((maa(&[(30.0, 0.0)], 30) - 100.0 / 30.0).abs() < 1e-12);
         assert_eq!(maa(&[], 30), 0.0);

@@ -603,6 +603,7 @@ fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
         rra5: mean(|m| m.rra5),
         rta5: mean(|m| m.rta5),
         maa30: mean(|m| m.maa30),
+        rotation_error_median_deg: mean(|m| m.rotation_error_median_deg),
         pairs: rows.iter().map(|m| m.pairs).sum(),
     })
 }
@@ -912,12 +913,20 @@ impl fmt::Display for EvalReport {
         writeln!(f)?;
         writeln!(
             f,
-            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows"
+            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows; rot.med: median rotation error (deg)"
         )?;
         writeln!(
             f,
-            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>6}",
-            "method (metadata)", "RRA@15", "RTA@15", "RRA@5", "RTA@5", "mAA@30", "windows", "pairs"
+            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>7} {:>6}",
+            "method (metadata)",
+            "RRA@15",
+            "RTA@15",
+            "RRA@5",
+            "RTA@5",
+            "mAA@30",
+            "rot.med",
+            "windows",
+            "pairs"
         )?;
         for row in &self.pose {
             let m = row.metrics.as_ref();
@@ -933,13 +942,14 @@ impl fmt::Display for EvalReport {
             };
             writeln!(
                 f,
-                "{:<48} {} {} {} {} {} {:>7} {:>6}",
+                "{:<48} {} {} {} {} {} {} {:>7} {:>6}",
                 name,
                 cell(m.map(|m| m.rra15), 6, 1),
                 cell(m.map(|m| m.rta15), 6, 1),
                 cell(m.map(|m| m.rra5), 6, 1),
                 cell(m.map(|m| m.rta5), 6, 1),
                 cell(m.map(|m| m.maa30), 6, 1),
+                cell(m.map(|m| m.rotation_error_median_deg), 7, 1),
                 row.windows,
                 m.map_or(0, |m| m.pairs)
             )?;
