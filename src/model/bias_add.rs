@@ -133,12 +133,7 @@ mod tests {
     use candle_core::{Device, Tensor, Var};
 
     use super::*;
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
-            .expect("diff")
-    }
+    use crate::model::test_util::max_abs_diff;
 
     #[test]
     fn matches_broadcast_add_and_its_gradients() {

@@ -174,6 +174,7 @@ mod tests {
     use candle_core::{Device, Tensor, Var};
 
     use super::*;
+    use crate::model::test_util::max_abs_diff;
 
     /// The same columns from pad, narrow and cat.
     fn composed(xs: &Tensor, k: usize) -> Tensor {
@@ -197,12 +198,6 @@ mod tests {
         Tensor::cat(&shifted, 1)
             .and_then(|t| t.reshape((n, k * k * c, h * w)))
             .expect("cat")
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
-            .expect("diff")
     }
 
     #[test]

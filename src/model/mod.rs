@@ -34,6 +34,8 @@ mod trainable_layer_norm;
 mod transformer;
 
 #[cfg(test)]
+mod test_util;
+#[cfg(test)]
 mod tests;
 
 pub use bench::{bench_forward, matmul_gflops, BenchOptions, BenchReport, BenchRow};

@@ -3,6 +3,7 @@
 use candle_core::{Device, Tensor};
 
 use super::ops::take_flop_count;
+use super::test_util::max_abs_diff;
 use super::*;
 
 /// 16×16 input, patch 4 (4×4 grid), width 32, 2 + 2 blocks.
@@ -62,19 +63,6 @@ fn input(cfg: &ModelConfig, frames: usize) -> ModelInput {
         images: images(cfg, frames, 1),
         frames: full_metadata(cfg, frames),
     }
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .expect("same shape")
-        .abs()
-        .expect("abs")
-        .flatten_all()
-        .expect("flatten")
-        .max(0)
-        .expect("max")
-        .to_scalar::<f32>()
-        .expect("scalar")
 }
 
 fn prediction_diff(a: &Prediction, b: &Prediction) -> f32 {

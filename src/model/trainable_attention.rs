@@ -109,6 +109,7 @@ mod tests {
 
     use super::*;
     use crate::model::ops::{self, OpsMode};
+    use crate::model::test_util::max_abs_diff;
 
     /// The composed reference: split heads, `ops::attention`, merge.
     fn composed(qkv: &Tensor, heads: usize) -> Tensor {
@@ -124,15 +125,6 @@ mod tests {
             .and_then(|t| t.transpose(1, 2))
             .and_then(|t| t.reshape((batch, tokens, dim)))
             .expect("attention")
-    }
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs())
-            .and_then(|d| d.flatten_all())
-            .and_then(|d| d.max(0))
-            .and_then(|d| d.to_scalar::<f32>())
-            .expect("diff")
     }
 
     #[test]

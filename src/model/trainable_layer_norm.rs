@@ -215,12 +215,7 @@ mod tests {
     use candle_core::{Device, Tensor, Var};
 
     use super::*;
-
-    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-        (a - b)
-            .and_then(|d| d.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>())
-            .expect("diff")
-    }
+    use crate::model::test_util::max_abs_diff;
 
     fn values(len: usize, seed: u32, offset: f32) -> Vec<f32> {
         (0..len)
