@@ -8,7 +8,9 @@ Settings: all (camera id, time and rig raymap kept), none (all three
 dropped), rig kept, rig dropped (with camera id or time kept). The last column
 is the median pose loss of the steps whose rig loss is above 0.5: without rig
 metadata, a proxy for samples with more than one camera. Old loss.csv files
-(before those columns) have nothing to split.
+(before those columns) have nothing to split. The kept_* columns count samples,
+so the split is per sample only for runs of one sample per step (the
+default); steps that count more than one sample are left out.
 """
 import csv
 import statistics
@@ -30,9 +32,14 @@ def main():
     path = sys.argv[1]
     per_bin = int(sys.argv[2]) if len(sys.argv) == 3 else 250
     with open(path, newline="") as f:
-        rows = [r for r in csv.DictReader(f) if r.get("kept_rig")]
+        rows = [
+            r
+            for r in csv.DictReader(f)
+            if r.get("kept_rig")
+            and all(r[k] in ("0", "1") for k in ("kept_camera", "kept_time", "kept_rig"))
+        ]
     if not rows:
-        sys.exit(f"{path}: no steps with kept_camera/kept_time/kept_rig columns")
+        sys.exit(f"{path}: no one-sample steps with kept_camera/kept_time/kept_rig columns")
     bins = {}
     for row in rows:
         key = ((int(row["step"]) - 1) // per_bin, setting(row))
