@@ -29,6 +29,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::{umeyama_sim3, GeometryError, Sim3};
+use crate::util::stats::median;
 
 /// Relative translations shorter than this are "no motion": their direction
 /// is undefined (see [`translation_angle_deg`]).
@@ -185,21 +186,6 @@ pub struct PoseMetrics {
     pub pairs: usize,
 }
 
-/// Median of finite values (mean of the middle two for an even count).
-fn median(values: impl Iterator<Item = f64>) -> f64 {
-    let mut values: Vec<f64> = values.filter(|v| v.is_finite()).collect();
-    if values.is_empty() {
-        return f64::NAN;
-    }
-    values.sort_by(|a, b| a.total_cmp(b));
-    let mid = values.len() / 2;
-    if values.len() % 2 == 1 {
-        values[mid]
-    } else {
-        (values[mid - 1] + values[mid]) / 2.0
-    }
-}
-
 /// Pose metrics from per-pair errors (see [`pose_pair_errors`]).
 pub fn pose_metrics_from_errors(pair_errors: &[(f64, f64)]) -> Result<PoseMetrics, MetricsError> {
     if pair_errors.is_empty() {
@@ -217,7 +203,7 @@ pub fn pose_metrics_from_errors(pair_errors: &[(f64, f64)]) -> Result<PoseMetric
         rra5: accuracy_at(rotations(), 5.0),
         rta5: accuracy_at(translations(), 5.0),
         maa30: maa(pair_errors, 30),
-        rotation_error_median_deg: median(rotations()),
+        rotation_error_median_deg: median(rotations()).unwrap_or(f64::NAN),
         pairs: pair_errors.len(),
     })
 }

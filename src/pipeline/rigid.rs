@@ -13,6 +13,7 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 
 use crate::geometry::chordal_mean;
 use crate::rig::RigWindow;
+use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
 
@@ -207,24 +208,12 @@ struct RigTimestep {
 /// Per-axis median (robust to one camera that is far off); None when an
 /// axis has no finite value.
 fn median_vector(values: &[Vector3<f64>]) -> Option<Vector3<f64>> {
-    let median = |axis: usize| -> Option<f64> {
-        let mut axis_values: Vec<f64> = values
-            .iter()
-            .map(|v| v[axis])
-            .filter(|v| v.is_finite())
-            .collect();
-        if axis_values.is_empty() {
-            return None;
-        }
-        axis_values.sort_by(|a, b| a.total_cmp(b));
-        let mid = axis_values.len() / 2;
-        Some(if axis_values.len().is_multiple_of(2) {
-            (axis_values[mid - 1] + axis_values[mid]) / 2.0
-        } else {
-            axis_values[mid]
-        })
-    };
-    Some(Vector3::new(median(0)?, median(1)?, median(2)?))
+    let axis_median = |axis: usize| median(values.iter().map(|v| v[axis]));
+    Some(Vector3::new(
+        axis_median(0)?,
+        axis_median(1)?,
+        axis_median(2)?,
+    ))
 }
 
 #[cfg(test)]
