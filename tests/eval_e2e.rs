@@ -47,7 +47,20 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
         ] {
             assert!(value > 99.99, "metadata {metadata}: {name} {value}");
         }
+        // The double's raymaps are metric through the rig calibration: its ego motion is the truth's.
+        let ego = m
+            .ego_motion_scale
+            .expect("metric windows have an ego-motion scale");
+        assert!(
+            (ego - 1.0).abs() < 0.02,
+            "metadata {metadata}: ego-motion scale {ego}"
+        );
     }
+    let standing = report.static_reference().unwrap().metrics.unwrap();
+    assert!(
+        standing.ego_motion_scale.unwrap() < 0.5,
+        "a rig standing still covers no ego motion: {standing:?}"
+    );
     // Without images the rig's motion is unknown: standing still fails every cross-time
     // translation, driving straight misses the lane change.
     let double = report.pose_row("none").unwrap().metrics.unwrap().maa30;

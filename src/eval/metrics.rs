@@ -182,6 +182,13 @@ pub struct PoseMetrics {
     /// so training runs show progress on it first.
     #[serde(default)]
     pub rotation_error_median_deg: f64,
+    /// Ego-motion scale: median over pairs of frames of different timesteps
+    /// of the predicted over the true distance between their camera centres
+    /// (see [`ego_motion_scale`]). Only for metric windows (the rig
+    /// calibration was given); 1 is right, below 1 the motion is shrunk. The
+    /// direction scores cannot show it on same-camera pairs.
+    #[serde(default)]
+    pub ego_motion_scale: Option<f64>,
     /// Number of frame pairs scored.
     pub pairs: usize,
 }
@@ -204,6 +211,7 @@ pub fn pose_metrics_from_errors(pair_errors: &[(f64, f64)]) -> Result<PoseMetric
         rta5: accuracy_at(translations(), 5.0),
         maa30: maa(pair_errors, 30),
         rotation_error_median_deg: median(rotations()).unwrap_or(f64::NAN),
+        ego_motion_scale: None,
         pairs: pair_errors.len(),
     })
 }
@@ -215,6 +223,43 @@ pub fn pose_metrics(
     gt_world_from_cam: &[Isometry3<f64>],
 ) -> Result<PoseMetrics, MetricsError> {
     pose_metrics_from_errors(&pose_pair_errors(pred_world_from_cam, gt_world_from_cam)?)
+}
+
+/// Pairs whose true centres are closer than this (m) are left out of
+/// [`ego_motion_scale`]: their ratio is dominated by noise.
+pub const EGO_SCALE_MIN_DISTANCE_M: f64 = 0.5;
+
+/// Median over frame pairs of different timesteps (`timesteps[k]` of frame
+/// k) of |c_i - c_j| predicted over |c_i - c_j| true, for pairs at least
+/// [`EGO_SCALE_MIN_DISTANCE_M`] apart in truth; centres in the same unit
+/// (metres). Same-timestep pairs are left out: with the rig calibration
+/// given they keep the calibrated baseline. None without such a pair.
+pub fn ego_motion_scale(
+    pred_world_from_cam: &[Isometry3<f64>],
+    gt_world_from_cam: &[Isometry3<f64>],
+    timesteps: &[usize],
+) -> Option<f64> {
+    let count = gt_world_from_cam
+        .len()
+        .min(pred_world_from_cam.len())
+        .min(timesteps.len());
+    let centre = |poses: &[Isometry3<f64>], k: usize| poses[k].translation.vector;
+    let mut ratios = Vec::new();
+    for i in 0..count {
+        for j in i + 1..count {
+            if timesteps[i] == timesteps[j] {
+                continue;
+            }
+            let truth = (centre(gt_world_from_cam, i) - centre(gt_world_from_cam, j)).norm();
+            if !(truth >= EGO_SCALE_MIN_DISTANCE_M) {
+                continue;
+            }
+            let predicted =
+                (centre(pred_world_from_cam, i) - centre(pred_world_from_cam, j)).norm();
+            ratios.push(predicted / truth);
+        }
+    }
+    median(ratios)
 }
 
 /// Rig mAA@30: pose mAA over pairs of rig-relative poses, one `rig_from_cam`
@@ -660,6 +705,27 @@ mod tests {
         pred[1].translation.vector.x = f64::NAN;
         let metrics = pose_metrics(&pred, &gt).unwrap();
         assert!(metrics.rta15 < 100.0 && metrics.maa30 < 100.0);
+    }
+
+    #[test]
+    fn ego_motion_scale_compares_motion_between_timesteps_only() {
+        let at = |x: f64, z: f64| pose(0.0, 0.0, 0.0, Vector3::new(x, 0.0, z));
+        // Camera 0 at timesteps 0, 1, 2 driving 5 m a step, predicted at half
+        // the motion; camera 1 at timestep 0, 1 m beside it, predicted 100 m off.
+        let truth = [at(0.0, 0.0), at(0.0, 5.0), at(0.0, 10.0), at(1.0, 0.0)];
+        let predicted = [at(0.0, 0.0), at(0.0, 2.5), at(0.0, 5.0), at(100.0, 0.0)];
+        let timesteps = [0, 1, 2, 0];
+        // Ratios 0.5, 0.5, 0.5 and two large ones: the median is 0.5, and the
+        // same-timestep pair (baseline 1 m against 100 m) does not count.
+        let scale = ego_motion_scale(&predicted, &truth, &timesteps).expect("pairs");
+        assert!((scale - 0.5).abs() < 1e-12, "{scale}");
+        let shrunk_baseline = [at(0.0, 0.0), at(0.0, 5.0), at(0.0, 10.0), at(0.3, 0.0)];
+        let scale = ego_motion_scale(&shrunk_baseline, &truth, &timesteps).expect("pairs");
+        assert!((scale - 1.0).abs() < 0.01, "{scale}");
+        // One timestep, or true motion below the minimum distance: no ratio.
+        assert_eq!(ego_motion_scale(&predicted, &truth, &[0, 0, 0, 0]), None);
+        let creeping = [at(0.0, 0.0), at(0.0, 0.1), at(0.0, 0.2), at(0.0, 0.3)];
+        assert_eq!(ego_motion_scale(&predicted, &creeping, &timesteps), None);
     }
 
     #[test]

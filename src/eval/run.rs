@@ -31,8 +31,8 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use super::metrics::{
-    cluster_assignment, point_metrics, pose_metrics, rig_id_accuracy, rig_maa, PointMetrics,
-    PoseMetrics,
+    cluster_assignment, ego_motion_scale, point_metrics, pose_metrics, rig_id_accuracy, rig_maa,
+    PointMetrics, PoseMetrics,
 };
 use super::truth::GroundTruth;
 use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
@@ -359,11 +359,13 @@ impl EvalSink<'_> {
             .collect();
         let mut predicted = Vec::new();
         let mut expected = Vec::new();
+        let mut timesteps = Vec::new();
         for frame in &window.frames {
             let Some(gt) = truth.world_from_cam(frame.camera, frame.timestamp_ns) else {
                 continue;
             };
             expected.push(gt);
+            timesteps.push(frame.timestep);
             predicted.push(
                 decoded
                     .get(&(frame.timestep, frame.camera))
@@ -371,7 +373,13 @@ impl EvalSink<'_> {
             );
         }
         match pose_metrics(&predicted, &expected) {
-            Ok(m) => self.scores.pose.push(m),
+            Ok(mut m) => {
+                // Only metric windows have a scale to compare (Unstr is up to scale).
+                if output.cameras.metric {
+                    m.ego_motion_scale = ego_motion_scale(&predicted, &expected, &timesteps);
+                }
+                self.scores.pose.push(m)
+            }
             Err(e) => self
                 .scores
                 .notes
@@ -428,6 +436,7 @@ impl EvalSink<'_> {
             return;
         };
         let mut expected = Vec::new();
+        let mut timesteps = Vec::new();
         let mut still = Vec::new();
         let mut moving = Vec::new();
         for frame in &output.window.frames {
@@ -438,6 +447,7 @@ impl EvalSink<'_> {
                 continue;
             };
             expected.push(gt);
+            timesteps.push(frame.timestep);
             still.push(world_from_base0 * base_from_cam);
             let dt = (frame.timestamp_ns as f64 - t0 as f64) * 1e-9;
             moving.push(
@@ -446,10 +456,12 @@ impl EvalSink<'_> {
                     * base_from_cam,
             );
         }
-        if let Ok(m) = pose_metrics(&still, &expected) {
+        if let Ok(mut m) = pose_metrics(&still, &expected) {
+            m.ego_motion_scale = ego_motion_scale(&still, &expected, &timesteps);
             self.scores.static_reference.push(m);
         }
-        if let Ok(m) = pose_metrics(&moving, &expected) {
+        if let Ok(mut m) = pose_metrics(&moving, &expected) {
+            m.ego_motion_scale = ego_motion_scale(&moving, &expected, &timesteps);
             self.scores.velocity_reference.push(m);
         }
     }
@@ -604,6 +616,10 @@ fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
         rta5: mean(|m| m.rta5),
         maa30: mean(|m| m.maa30),
         rotation_error_median_deg: mean(|m| m.rotation_error_median_deg),
+        ego_motion_scale: {
+            let scales: Vec<f64> = rows.iter().filter_map(|m| m.ego_motion_scale).collect();
+            self::mean(&scales)
+        },
         pairs: rows.iter().map(|m| m.pairs).sum(),
     })
 }
@@ -913,11 +929,11 @@ impl fmt::Display for EvalReport {
         writeln!(f)?;
         writeln!(
             f,
-            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows; rot.med: median rotation error (deg)"
+            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows; rot.med: median rotation error (deg); ego: predicted over true ego motion (metric runs)"
         )?;
         writeln!(
             f,
-            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>7} {:>6}",
+            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>5} {:>7} {:>6}",
             "method (metadata)",
             "RRA@15",
             "RTA@15",
@@ -925,6 +941,7 @@ impl fmt::Display for EvalReport {
             "RTA@5",
             "mAA@30",
             "rot.med",
+            "ego",
             "windows",
             "pairs"
         )?;
@@ -942,7 +959,7 @@ impl fmt::Display for EvalReport {
             };
             writeln!(
                 f,
-                "{:<48} {} {} {} {} {} {} {:>7} {:>6}",
+                "{:<48} {} {} {} {} {} {} {} {:>7} {:>6}",
                 name,
                 cell(m.map(|m| m.rra15), 6, 1),
                 cell(m.map(|m| m.rta15), 6, 1),
@@ -950,6 +967,7 @@ impl fmt::Display for EvalReport {
                 cell(m.map(|m| m.rta5), 6, 1),
                 cell(m.map(|m| m.maa30), 6, 1),
                 cell(m.map(|m| m.rotation_error_median_deg), 7, 1),
+                cell(m.and_then(|m| m.ego_motion_scale), 5, 2),
                 row.windows,
                 m.map_or(0, |m| m.pairs)
             )?;
