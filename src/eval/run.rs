@@ -9,7 +9,9 @@
 //! - pose: every frame pair of the window's decoded poses against the ground
 //!   truth `world_from_base(t) · base_from_cam` (ego trajectory ∘ extrinsics);
 //!   frames the pipeline could not decode count as wrong; metrics are averaged
-//!   over windows;
+//!   over windows; in metric windows also the ego-motion scale (predicted over
+//!   true distance between camera centres of different timesteps), which the
+//!   direction scores miss on same-camera pairs;
 //! - points: the window's predicted points (confidence above the threshold)
 //!   mapped to the world by the Sim(3) that aligns the predicted camera centres
 //!   to the ground-truth ones, against the lidar scans of the window's time
