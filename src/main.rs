@@ -113,7 +113,8 @@ enum Command {
         #[arg(long, default_value_t = rig3r::rig::DEFAULT_FRAME_BUDGET)]
         frame_budget: usize,
         /// Which points go into the point clouds: `50%` drops each frame's least confident
-        /// half (the default: it suits any model's confidence scale); a number such as `1.5`
+        /// half (the default: it suits any model's confidence scale), and all of a frame's
+        /// points at its lowest confidence when others lie above it; a number such as `1.5`
         /// keeps the points with confidence at least that (confidence is 1 + exp(x) > 1).
         #[arg(long, default_value_t = rig3r::out::ConfidenceFilter::default())]
         confidence: rig3r::out::ConfidenceFilter,
@@ -228,7 +229,7 @@ enum BenchCommand {
     /// rate that implies, against this machine's f32 matmul rate.
     #[command(after_help = "Example:\n  rig3r bench train --frames 12 --repeat 5")]
     Train {
-        /// Frames per training sample (models/default was fine-tuned on 12).
+        /// Frames per training sample (models/default was fine-tuned on 12, then on 24).
         #[arg(long, default_value_t = 12)]
         frames: usize,
         /// Timed steps after one warm-up step.

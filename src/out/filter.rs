@@ -3,7 +3,9 @@
 //! The model's confidence is `1 + exp(x)` on a scale that depends on the
 //! model and how well it fits the data, so an absolute threshold that suits
 //! one model keeps nothing of another's points. The default is therefore
-//! relative, per frame, like VGGT's viewer: drop the least confident half.
+//! relative, per frame, like VGGT's viewer: drop the least confident half
+//! (and every point at the frame's floor confidence, see
+//! [`ConfidenceFilter::DropLeastConfident`]).
 
 use std::fmt;
 use std::str::FromStr;
@@ -15,7 +17,11 @@ pub enum ConfidenceFilter {
     /// Keep points with confidence at least this.
     AtLeast(f32),
     /// Drop this percent (0 to 100) of each frame's least confident points;
-    /// points tied with the cut-off confidence are kept.
+    /// points tied with the cut-off confidence are kept, unless the cut-off
+    /// is the frame's lowest confidence and some points lie above it: then
+    /// every point at that floor is dropped. A model whose confidence logits
+    /// sit far below 0 gives `1 + exp(x) = 1` exactly in f32 for many points,
+    /// which says nothing about them except that they are the least confident.
     DropLeastConfident(f32),
 }
 
@@ -47,7 +53,21 @@ impl ConfidenceFilter {
                     return f32::INFINITY;
                 }
                 let (_, cut, _) = finite.select_nth_unstable_by(drop, f32::total_cmp);
-                *cut
+                let cut = *cut;
+                let floor = finite.iter().copied().fold(f32::INFINITY, f32::min);
+                if cut > floor {
+                    return cut;
+                }
+                // The cut falls on the floor: keep what lies above it, or the
+                // whole frame when it all ties.
+                finite
+                    .iter()
+                    .copied()
+                    .filter(|c| *c > floor)
+                    .fold(None, |low: Option<f32>, c| {
+                        Some(low.map_or(c, |l| l.min(c)))
+                    })
+                    .unwrap_or(floor)
             }
         }
     }
@@ -138,6 +158,25 @@ mod tests {
         // The kept ones are the most confident.
         let threshold = ConfidenceFilter::default().frame_threshold(&confidences);
         assert_eq!(threshold, confidences[50]);
+    }
+
+    #[test]
+    fn percent_drops_points_tied_at_the_frame_floor() {
+        // 60 points saturated at exactly 1 and 40 just above: the 50% cut falls
+        // on the floor, so the floor goes and the 40 stay.
+        let mut confidences = vec![1.0f32; 60];
+        confidences.extend((1..=40).map(|i| 1.0 + i as f32 * 1e-3));
+        assert_eq!(kept(ConfidenceFilter::default(), &confidences), 40);
+        assert_eq!(
+            kept(ConfidenceFilter::DropLeastConfident(0.0), &confidences),
+            100
+        );
+        // A frame that ties everywhere has nothing to rank by: all of it stays.
+        assert_eq!(kept(ConfidenceFilter::default(), &[1.0f32; 10]), 10);
+        // A cut above the floor keeps its ties as before.
+        let mut above = vec![1.0f32; 2];
+        above.extend([3.0f32; 8]);
+        assert_eq!(kept(ConfidenceFilter::default(), &above), 8);
     }
 
     #[test]
