@@ -251,7 +251,7 @@ pub fn ego_motion_scale(
                 continue;
             }
             let truth = (centre(gt_world_from_cam, i) - centre(gt_world_from_cam, j)).norm();
-            if !(truth >= EGO_SCALE_MIN_DISTANCE_M) {
+            if !truth.is_finite() || truth < EGO_SCALE_MIN_DISTANCE_M {
                 continue;
             }
             let predicted =
