@@ -610,18 +610,16 @@ fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
         return None;
     }
     let n = rows.len() as f64;
-    let mean = |f: fn(&PoseMetrics) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let average = |f: fn(&PoseMetrics) -> f64| rows.iter().map(f).sum::<f64>() / n;
+    let scales: Vec<f64> = rows.iter().filter_map(|m| m.ego_motion_scale).collect();
     Some(PoseMetrics {
-        rra15: mean(|m| m.rra15),
-        rta15: mean(|m| m.rta15),
-        rra5: mean(|m| m.rra5),
-        rta5: mean(|m| m.rta5),
-        maa30: mean(|m| m.maa30),
-        rotation_error_median_deg: mean(|m| m.rotation_error_median_deg),
-        ego_motion_scale: {
-            let scales: Vec<f64> = rows.iter().filter_map(|m| m.ego_motion_scale).collect();
-            self::mean(&scales)
-        },
+        rra15: average(|m| m.rra15),
+        rta15: average(|m| m.rta15),
+        rra5: average(|m| m.rra5),
+        rta5: average(|m| m.rta5),
+        maa30: average(|m| m.maa30),
+        rotation_error_median_deg: average(|m| m.rotation_error_median_deg),
+        ego_motion_scale: mean(&scales),
         pairs: rows.iter().map(|m| m.pairs).sum(),
     })
 }

@@ -64,9 +64,7 @@ impl ConfidenceFilter {
                     .iter()
                     .copied()
                     .filter(|c| *c > floor)
-                    .fold(None, |low: Option<f32>, c| {
-                        Some(low.map_or(c, |l| l.min(c)))
-                    })
+                    .reduce(f32::min)
                     .unwrap_or(floor)
             }
         }
