@@ -1,0 +1,75 @@
+//! How long a model's predicted translations are against the targets, on 12
+//! training-distribution 24-frame samples with every metadata field kept
+//! (the model card's ego-motion diagnosis):
+//!   cargo run --release --example raymap_scale -- models/default
+use nalgebra::Vector3;
+use rig3r::model::Rig3r;
+use rig3r::train::config::SynthSampleConfig;
+use rig3r::train::sample::{SampleSource, SynthSource};
+use rig3r::util::stats::median;
+
+fn main() -> anyhow::Result<()> {
+    let dir = std::env::args()
+        .nth(1)
+        .ok_or_else(|| anyhow::anyhow!("usage: raymap_scale MODEL_DIR"))?;
+    let device = candle_core::Device::Cpu;
+    let model = Rig3r::load_dir(std::path::Path::new(&dir), &device)?;
+    let config = SynthSampleConfig {
+        metadata_dropout: 0.0,
+        augment: false,
+        crop_probability: 0.0,
+        max_stride: 8,
+        ..Default::default()
+    };
+    let source = SynthSource::new(model.config(), 24, config);
+    let (mut rig, mut pose, mut points) = (Vec::new(), Vec::new(), Vec::new());
+    for step in 0..12u64 {
+        let sample = source.sample(77, 500_000 + step, 0)?;
+        let prediction = model.forward(&sample.to_input(&device)?)?;
+        let pixels = sample.height * sample.width;
+        let pose_raymap: Vec<f32> = prediction.pose_raymap.flatten_all()?.to_vec1()?;
+        let rig_raymap: Vec<f32> = prediction.rig_raymap.flatten_all()?.to_vec1()?;
+        let pointmap: Vec<f32> = prediction.pointmap.flatten_all()?.to_vec1()?;
+        // The loss's predicted centre: the pixel mean of the centre channels.
+        let centre = |raymap: &[f32], k: usize| {
+            (0..pixels)
+                .map(|p| {
+                    let i = (k * pixels + p) * 6;
+                    Vector3::new(
+                        raymap[i + 3] as f64,
+                        raymap[i + 4] as f64,
+                        raymap[i + 5] as f64,
+                    )
+                })
+                .sum::<Vector3<f64>>()
+                / pixels as f64
+        };
+        let vector = |v: &[f32], k: usize| {
+            Vector3::new(v[3 * k] as f64, v[3 * k + 1] as f64, v[3 * k + 2] as f64)
+        };
+        for k in 0..sample.frames.len() {
+            let rig_target = vector(&sample.rig_centres, k);
+            let pose_target = vector(&sample.pose_centres, k);
+            if rig_target.norm() > 0.01 {
+                rig.push(centre(&rig_raymap, k).norm() / rig_target.norm());
+            }
+            if pose_target.norm() > 0.05 {
+                pose.push(centre(&pose_raymap, k).norm() / pose_target.norm());
+            }
+            for p in 0..pixels {
+                let i = k * pixels + p;
+                let target = vector(&sample.pointmap, i);
+                if sample.point_mask[i] > 0.0 && target.norm() > 0.05 {
+                    points.push(vector(&pointmap, i).norm() / target.norm());
+                }
+            }
+        }
+    }
+    println!(
+        "median |predicted| / |target| over 12 samples: pose-raymap centres {:.2}, rig-raymap centres {:.2}, points {:.2}",
+        median(pose).unwrap_or(f64::NAN),
+        median(rig).unwrap_or(f64::NAN),
+        median(points).unwrap_or(f64::NAN)
+    );
+    Ok(())
+}
