@@ -11,7 +11,9 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use rig3r::discovery::{cluster_with_scale, Clustering, DiscoveryConfig, RigObservation};
+use rig3r::discovery::{
+    cluster_with_scale, observation, Clustering, DiscoveryConfig, RigObservation,
+};
 use rig3r::eval::metrics::rig_id_accuracy;
 use rig3r::model::Rig3r;
 use rig3r::pipeline::predict::ModelPredictor;
@@ -62,19 +64,7 @@ impl WindowSink for Bound {
         let observations: Vec<RigObservation> = discovery
             .frames
             .iter()
-            .filter_map(|&f| {
-                let frame = &frames[f];
-                let mut rig_from_cam = frame.rig_from_cam?;
-                if let Some(s) = output.cameras.metres_per_unit {
-                    rig_from_cam.translation.vector /= s;
-                }
-                let focal = frame
-                    .rig_intrinsics
-                    .as_ref()
-                    .filter(|k| k.width > 0)
-                    .map(|k| k.fx / k.width as f64);
-                Some(RigObservation::frame(rig_from_cam, focal))
-            })
+            .filter_map(|&f| observation(&frames[f], output.cameras.metres_per_unit))
             .collect();
         if observations.len() != truth.len() || truth.is_empty() {
             return Ok(());

@@ -42,7 +42,8 @@ pub struct WindowDiscovery {
 
 /// Observation of a decoded frame, centre in model units (mean scene depth 1),
 /// so `DiscoveryConfig::min_rig_scale` means the same for metric and unscaled windows.
-fn observation(
+/// None without a rig raymap.
+pub fn observation(
     frame: &crate::pipeline::DecodedFrame,
     metres_per_unit: Option<f64>,
 ) -> Option<RigObservation> {
