@@ -29,7 +29,11 @@ fn main() -> anyhow::Result<()> {
             .with_context(|| format!("reading {}", dir.join(CONFIG_FILE).display()))?;
         let parse = |s: &str| serde_json::from_str::<serde_json::Value>(s);
         if parse(&this_config)? != parse(&config)? {
-            bail!("{} has another config than {}", dir.display(), first.display());
+            bail!(
+                "{} has another config than {}",
+                dir.display(),
+                first.display()
+            );
         }
         let weights = dir.join(WEIGHTS_FILE);
         let tensors = candle_core::safetensors::load(&weights, &device)
@@ -48,7 +52,10 @@ fn main() -> anyhow::Result<()> {
             let total = match (index, sum.remove(&name)) {
                 (0, _) => tensor,
                 (_, None) => {
-                    bail!("{}: tensor {name} is not in the first model", weights.display())
+                    bail!(
+                        "{}: tensor {name} is not in the first model",
+                        weights.display()
+                    )
                 }
                 (_, Some(total)) => {
                     if total.shape() != tensor.shape() {

@@ -20,7 +20,6 @@ use rig3r::pipeline::predict::ModelPredictor;
 use rig3r::pipeline::{process_with_sink, PipelineError, ProcessOptions, WindowOutput, WindowSink};
 use rig3r::rig::MetadataSelection;
 
-
 /// Per camera count: accuracies (percent) of default, oracle k, rotation-only oracle k.
 #[derive(Default)]
 struct Bound {
@@ -114,8 +113,14 @@ fn main() -> anyhow::Result<()> {
             metadata: Some(MetadataSelection::NONE),
             ..Default::default()
         };
-        let result =
-            process_with_sink(log, &scratch, &mut predictor, &options, |_, _| {}, &mut bound);
+        let result = process_with_sink(
+            log,
+            &scratch,
+            &mut predictor,
+            &options,
+            |_, _| {},
+            &mut bound,
+        );
         let _ = std::fs::remove_file(&scratch);
         result?;
     }
