@@ -11,9 +11,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use rig3r::discovery::{
-    cluster_with_scale, observation, Clustering, DiscoveryConfig, RigObservation,
-};
+use rig3r::discovery::{cluster, observation, Clustering, DiscoveryConfig, RigObservation};
 use rig3r::eval::metrics::rig_id_accuracy;
 use rig3r::model::Rig3r;
 use rig3r::pipeline::predict::ModelPredictor;
@@ -27,30 +25,24 @@ struct Bound {
 }
 
 /// Threshold bisection: average-linkage merge heights grow monotonically, so
-/// the cluster count falls as the threshold rises.
+/// the cluster count falls as the threshold rises. The last trial when no
+/// threshold gives exactly k (ties in the merge heights).
 fn cut_at(observations: &[RigObservation], k: usize, config: &DiscoveryConfig) -> Clustering {
-    let scale = rig3r::discovery::cluster::rig_scale(observations, config.min_rig_scale);
     let (mut low, mut high) = (1e-6, 1e6f64);
-    let mut best = cluster_with_scale(observations, scale, config);
-    for _ in 0..80 {
-        let mid = (low * high).sqrt();
-        let trial = DiscoveryConfig {
-            threshold: mid,
-            ..config.clone()
-        };
-        let clustering = cluster_with_scale(observations, scale, &trial);
+    let mut trial = config.clone();
+    loop {
+        trial.threshold = (low * high).sqrt();
+        let clustering = cluster(observations, &trial);
         let n = clustering.cameras.len();
-        if n == k {
+        if n == k || high / low < 1.0 + 1e-9 {
             return clustering;
         }
         if n > k {
-            low = mid;
+            low = trial.threshold;
         } else {
-            high = mid;
+            high = trial.threshold;
         }
-        best = clustering;
     }
-    best
 }
 
 impl WindowSink for Bound {
