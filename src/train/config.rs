@@ -110,6 +110,14 @@ pub struct SynthSampleConfig {
     /// exactly as before.
     #[serde(default)]
     pub min_frames: usize,
+    /// Probability that a sample is a metadata-free pair of frames (two
+    /// cameras of one timestep, or one camera at two) instead of a window
+    /// of `frames_per_sample`: pair steps teach the cameras' yaw without
+    /// metadata at a tenth of a 24-frame step's cost (model card, "Why
+    /// Unstr stays low"). 0 (the default, and what configs without the
+    /// field get) draws nothing, so their samples stay exactly as before.
+    #[serde(default)]
+    pub pair_fraction: f64,
 }
 
 impl Default for SynthSampleConfig {
@@ -125,6 +133,7 @@ impl Default for SynthSampleConfig {
             max_source_scale: 2.0,
             no_metadata_probability: 0.0,
             min_frames: 0,
+            pair_fraction: 0.0,
         }
     }
 }
@@ -207,6 +216,14 @@ impl TrainConfig {
         }
         if !(0.0..=1.0).contains(&self.synth.no_metadata_probability) {
             return fail("no_metadata_probability must be in [0, 1]".into());
+        }
+        if !(0.0..=1.0).contains(&self.synth.pair_fraction) {
+            return fail("pair_fraction must be in [0, 1]".into());
+        }
+        if self.synth.pair_fraction > 0.0 && !self.logs.paths.is_empty() {
+            return fail(
+                "pair_fraction is for synthetic windows only: set it to 0 with logs".into(),
+            );
         }
         if !(self.synth.min_crop > 0.0 && self.synth.min_crop <= 1.0) {
             return fail("min_crop must be in (0, 1]".into());

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use candle_core::Device;
 
-use super::config::TrainConfig;
+use super::config::{SynthSampleConfig, TrainConfig};
 use super::log_source::{LogSource, MixedSource};
 use super::loss::LossValues;
 use super::plot::write_loss_plot;
@@ -256,13 +256,58 @@ pub fn run_training(
     })
 }
 
-/// The synthetic sample source for a config.
+/// The synthetic sample source for a config: windows of
+/// `frames_per_sample`, with metadata-free pairs mixed in when
+/// `synth.pair_fraction` is set.
 pub fn synth_source(config: &TrainConfig, model: &ModelConfig) -> Arc<dyn SampleSource> {
-    Arc::new(SynthSource::new(
+    let windows = SynthSource::new(model, config.frames_per_sample, config.synth.clone());
+    if config.synth.pair_fraction <= 0.0 {
+        return Arc::new(windows);
+    }
+    let pairs = SynthSource::new(
         model,
-        config.frames_per_sample,
-        config.synth.clone(),
-    ))
+        2,
+        SynthSampleConfig {
+            min_frames: 0,
+            no_metadata_probability: 1.0,
+            pair_fraction: 0.0,
+            ..config.synth.clone()
+        },
+    );
+    Arc::new(PairMixSource {
+        windows,
+        pairs,
+        pair_fraction: config.synth.pair_fraction,
+    })
+}
+
+/// Metadata-free pairs for a fraction of the samples, windows for the rest;
+/// the choice per sample is a pure function of `(seed, step, index)`.
+pub struct PairMixSource {
+    pub windows: SynthSource,
+    pub pairs: SynthSource,
+    /// Probability that a sample is a pair.
+    pub pair_fraction: f64,
+}
+
+impl SampleSource for PairMixSource {
+    fn sample(&self, seed: u64, step: u64, index: usize) -> Result<TrainingSample, TrainError> {
+        let mut rng = SynthSource::rng(seed ^ 0x5041_4952, step, index);
+        if rng.chance(self.pair_fraction) {
+            self.pairs.sample(seed, step, index)
+        } else {
+            self.windows.sample(seed, step, index)
+        }
+    }
+
+    fn describe(&self) -> String {
+        format!(
+            "{:.0}% metadata-free pairs; {:.0}% {}",
+            100.0 * self.pair_fraction,
+            100.0 * (1.0 - self.pair_fraction),
+            self.windows.describe()
+        )
+    }
 }
 
 /// The config's sample source: synthetic windows, mixed with windows from

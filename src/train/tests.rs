@@ -716,3 +716,49 @@ fn training_bench_reports_step_times_and_rates() {
         "{text}"
     );
 }
+
+#[test]
+fn pair_fraction_mixes_metadata_free_pairs_into_the_windows() {
+    let mut config = tiny_config(4);
+    let windows_only = super::run::synth_source(&config, &tiny());
+    config.synth.pair_fraction = 0.5;
+    let mixed = super::run::synth_source(&config, &tiny());
+    assert!(mixed.describe().contains("50% metadata-free pairs"));
+    let (mut pairs, mut windows) = (0, 0);
+    for step in 1..=12 {
+        let sample = mixed.sample(config.seed, step, 0).expect("sample");
+        let again = mixed.sample(config.seed, step, 0).expect("sample again");
+        assert_eq!(
+            sample.images, again.images,
+            "step {step} is not reproducible"
+        );
+        if sample.frame_count() == 2 {
+            pairs += 1;
+            assert!(sample
+                .metadata
+                .iter()
+                .all(|m| m.camera_id.is_none() && m.time_s.is_none() && m.rig_raymap.is_none()));
+        } else {
+            windows += 1;
+            assert_eq!(sample.frame_count(), 4);
+            // A window is the sample the config without pairs draws.
+            let plain = windows_only.sample(config.seed, step, 0).expect("plain");
+            assert_eq!(sample.images, plain.images);
+        }
+    }
+    assert!(pairs > 0 && windows > 0, "{pairs} pairs, {windows} windows");
+
+    // Older configs read as 0; out-of-range values and logs are refused.
+    let mut json: serde_json::Value =
+        serde_json::from_str(&TrainConfig::default().to_json()).expect("json");
+    let synth = json["synth"].as_object_mut().expect("synth object");
+    assert!(synth.remove("pair_fraction").is_some());
+    let older = TrainConfig::from_json(&json.to_string()).expect("older config parses");
+    assert_eq!(older.synth.pair_fraction, 0.0);
+    let mut bad = TrainConfig::default();
+    bad.synth.pair_fraction = 1.5;
+    assert!(bad.validate().is_err());
+    bad.synth.pair_fraction = 0.5;
+    bad.logs.paths = vec!["drive.mcap".into()];
+    assert!(bad.validate().is_err());
+}
