@@ -687,13 +687,18 @@ fn no_metadata_probability_drops_every_field_together() {
     );
 }
 
-#[test]
-fn configs_without_no_metadata_probability_read_as_zero() {
+/// The default config as a config file written before `synth.<field>` existed.
+fn config_without_synth_field(field: &str) -> TrainConfig {
     let mut json: serde_json::Value =
         serde_json::from_str(&TrainConfig::default().to_json()).expect("json");
     let synth = json["synth"].as_object_mut().expect("synth object");
-    assert!(synth.remove("no_metadata_probability").is_some());
-    let config = TrainConfig::from_json(&json.to_string()).expect("older config parses");
+    assert!(synth.remove(field).is_some(), "no synth.{field}");
+    TrainConfig::from_json(&json.to_string()).expect("older config parses")
+}
+
+#[test]
+fn configs_without_no_metadata_probability_read_as_zero() {
+    let config = config_without_synth_field("no_metadata_probability");
     assert_eq!(config.synth.no_metadata_probability, 0.0);
     let mut bad = TrainConfig::default();
     bad.synth.no_metadata_probability = 1.5;
@@ -749,11 +754,7 @@ fn pair_fraction_mixes_metadata_free_pairs_into_the_windows() {
     assert!(pairs > 0 && windows > 0, "{pairs} pairs, {windows} windows");
 
     // Older configs read as 0; out-of-range values and logs are refused.
-    let mut json: serde_json::Value =
-        serde_json::from_str(&TrainConfig::default().to_json()).expect("json");
-    let synth = json["synth"].as_object_mut().expect("synth object");
-    assert!(synth.remove("pair_fraction").is_some());
-    let older = TrainConfig::from_json(&json.to_string()).expect("older config parses");
+    let older = config_without_synth_field("pair_fraction");
     assert_eq!(older.synth.pair_fraction, 0.0);
     let mut bad = TrainConfig::default();
     bad.synth.pair_fraction = 1.5;
