@@ -1,13 +1,19 @@
 //! Whether rig ID is limited by the clustering or by the rig raymaps: runs
 //! logs with no metadata (as `eval`'s discovery rows do) and scores each
 //! window's frames three ways against their true cameras:
-//! - `default`: the shipped clustering (`DiscoveryConfig::default()`);
+//! - `model's`: the clustering `process` would use with this model (its
+//!   directory's `discovery.json`, else `DiscoveryConfig::default()`);
 //! - `oracle k`: the same average-linkage clustering cut where it gives the
 //!   window's true number of cameras (a bound no unsupervised cut can beat
 //!   with this distance);
-//! - `oracle k, rotation only`: as above with the centre and focal terms off.
+//! - `oracle k, rotation only`: as above with the centre and focal terms off;
+//! - `xS`: the model's clustering with its merge threshold times S (every
+//!   tolerance scaled alike), for each S of `--scales` (default 2,3): a
+//!   setting that could ship with a model whose frames of one camera spread
+//!   wider. Each with the mean number of clusters per window, which must stay
+//!   1 on monocular logs.
 //!
-//! `cargo run --release --example rig_id_bound -- MODEL_DIR LOG...`
+//! `cargo run --release --example rig_id_bound -- MODEL_DIR [--scales 2,3,4] LOG...`
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -18,10 +24,16 @@ use rig3r::pipeline::predict::ModelPredictor;
 use rig3r::pipeline::{process_with_sink, PipelineError, ProcessOptions, WindowOutput, WindowSink};
 use rig3r::rig::MetadataSelection;
 
-/// Per camera count: accuracies (percent) of default, oracle k, rotation-only oracle k.
-#[derive(Default)]
+/// Rig ID accuracies (percent) and cluster counts of the windows, for one clustering.
+type Scores = (Vec<f64>, Vec<f64>);
+
+/// Per camera count and clustering (the model's, oracle k, rotation-only oracle
+/// k, then one per threshold scale): rig ID accuracies (percent) and cluster
+/// counts of the windows.
 struct Bound {
-    by_cameras: BTreeMap<usize, [Vec<f64>; 3]>,
+    config: DiscoveryConfig,
+    scales: Vec<f64>,
+    by_cameras: BTreeMap<usize, Vec<Scores>>,
 }
 
 /// Threshold bisection: average-linkage merge heights grow monotonically, so
@@ -66,21 +78,32 @@ impl WindowSink for Bound {
         let k = cameras.len();
         // Frames without a rig raymap count as wrong, as in eval.
         let scored = truth.len() as f64 / output.window.frames.len().max(1) as f64;
-        let config = DiscoveryConfig::default();
+        let config = self.config.clone();
         let rotation_only = DiscoveryConfig {
             centre_tolerance: 1e9,
             focal_tolerance: 1e9,
             ..config.clone()
         };
-        let entry = self.by_cameras.entry(k).or_default();
-        let labels = [
-            discovery.clustering.labels.clone(),
-            cut_at(&observations, k, &config).labels,
-            cut_at(&observations, k, &rotation_only).labels,
+        let mut clusterings = vec![
+            discovery.clustering.clone(),
+            cut_at(&observations, k, &config),
+            cut_at(&observations, k, &rotation_only),
         ];
-        for (scores, labels) in entry.iter_mut().zip(labels) {
-            if let Ok(accuracy) = rig_id_accuracy(&labels, &truth) {
+        for scale in &self.scales {
+            let wider = DiscoveryConfig {
+                threshold: config.threshold * scale,
+                ..config.clone()
+            };
+            clusterings.push(cluster(&observations, &wider));
+        }
+        let entry = self
+            .by_cameras
+            .entry(k)
+            .or_insert_with(|| vec![Default::default(); clusterings.len()]);
+        for ((scores, counts), clustering) in entry.iter_mut().zip(clusterings) {
+            if let Ok(accuracy) = rig_id_accuracy(&clustering.labels, &truth) {
                 scores.push(accuracy * scored);
+                counts.push(clustering.cameras.len() as f64);
             }
         }
         Ok(())
@@ -88,21 +111,41 @@ impl WindowSink for Bound {
 }
 
 fn main() -> anyhow::Result<()> {
-    let mut args = std::env::args().skip(1);
-    let dir = args
-        .next()
-        .ok_or_else(|| anyhow::anyhow!("usage: rig_id_bound MODEL_DIR LOG..."))?;
+    let usage = "usage: rig_id_bound MODEL_DIR [--scales 2,3,4] LOG...";
+    let mut args = std::env::args().skip(1).peekable();
+    let dir = args.next().ok_or_else(|| anyhow::anyhow!(usage))?;
+    let mut scales = vec![2.0, 3.0];
+    if args.peek().map(String::as_str) == Some("--scales") {
+        args.next();
+        let list = args.next().ok_or_else(|| anyhow::anyhow!(usage))?;
+        scales = list
+            .split(',')
+            .map(|s| s.trim().parse::<f64>())
+            .collect::<Result<_, _>>()
+            .map_err(|e| anyhow::anyhow!("--scales {list}: {e}"))?;
+        anyhow::ensure!(
+            scales.iter().all(|s| s.is_finite() && *s > 0.0),
+            "--scales {list}: each scale must be a positive number"
+        );
+    }
     let logs: Vec<PathBuf> = args.map(PathBuf::from).collect();
+    anyhow::ensure!(!logs.is_empty(), usage);
     let model = Rig3r::load_dir(Path::new(&dir), &candle_core::Device::Cpu)?;
     let mut predictor = ModelPredictor {
         model,
         name: dir.clone(),
     };
-    let mut bound = Bound::default();
+    let config = DiscoveryConfig::for_model_dir(Path::new(&dir))?;
+    let mut bound = Bound {
+        config: config.clone(),
+        scales: scales.clone(),
+        by_cameras: BTreeMap::new(),
+    };
     let scratch = std::env::temp_dir().join(format!("rig_id_bound-{}.mcap", std::process::id()));
     for log in &logs {
         let options = ProcessOptions {
             metadata: Some(MetadataSelection::NONE),
+            discovery: config.clone(),
             ..Default::default()
         };
         let result = process_with_sink(
@@ -116,15 +159,26 @@ fn main() -> anyhow::Result<()> {
         let _ = std::fs::remove_file(&scratch);
         result?;
     }
-    println!("cameras  windows  rig ID %: default  oracle k  oracle k, rotation only");
-    for (cameras, [default, oracle, rotation]) in &bound.by_cameras {
-        let m = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len() as f64;
+    let mut columns = vec![
+        "model's".to_string(),
+        "oracle k".into(),
+        "oracle k, rotation only".into(),
+    ];
+    columns.extend(scales.iter().map(|s| format!("x{s}")));
+    println!(
+        "cameras  windows  rig ID % (mean clusters per window): {}",
+        columns.join(" | ")
+    );
+    let mean = |v: &Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    for (cameras, entry) in &bound.by_cameras {
+        let cells: Vec<String> = entry
+            .iter()
+            .map(|(scores, counts)| format!("{:.1} ({:.2})", mean(scores), mean(counts)))
+            .collect();
         println!(
-            "{cameras:>7}  {:>7}  {:>17.1}  {:>8.1}  {:>23.1}",
-            default.len(),
-            m(default),
-            m(oracle),
-            m(rotation)
+            "{cameras:>7}  {:>7}  {}",
+            entry.first().map_or(0, |(scores, _)| scores.len()),
+            cells.join(" | ")
         );
     }
     Ok(())

@@ -89,7 +89,7 @@ enum Command {
         log: PathBuf,
         #[arg(short, long)]
         output: PathBuf,
-        /// Model directory (config.json + model.safetensors); default: the shipped model.
+        /// Model directory (config.json + model.safetensors; optional discovery.json: the clustering of rig discovery tuned for that model); default: the shipped model.
         #[arg(long)]
         model: Option<PathBuf>,
         /// Use a randomly initialized `small` model (plumbing checks only: its poses mean nothing).
@@ -141,7 +141,7 @@ enum Command {
         /// Also evaluate the fixed held-out set in this directory, synthesizing missing logs.
         #[arg(long)]
         held_out: Option<PathBuf>,
-        /// Model directory (config.json + model.safetensors); default: the shipped model.
+        /// Model directory (config.json + model.safetensors; optional discovery.json: the clustering of rig discovery tuned for that model); default: the shipped model.
         #[arg(long)]
         model: Option<PathBuf>,
         /// Use a randomly initialized `small` model (a floor for the tables).
@@ -362,7 +362,7 @@ fn run(cli: Cli) -> Result<()> {
                 None => None,
             };
             rig3r::model::tune_allocator();
-            let options = rig3r::pipeline::ProcessOptions {
+            let mut options = rig3r::pipeline::ProcessOptions {
                 metadata,
                 window: rig3r::rig::WindowConfig {
                     timesteps: window_timesteps,
@@ -398,6 +398,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 let model = rig3r::model::Rig3r::load_dir(&dir, &candle_core::Device::Cpu)
                     .with_context(|| format!("loading the model in {}", dir.display()))?;
+                options.discovery = rig3r::discovery::DiscoveryConfig::for_model_dir(&dir)?;
                 Box::new(rig3r::pipeline::ModelPredictor {
                     model,
                     name: dir.display().to_string(),

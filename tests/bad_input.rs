@@ -216,3 +216,33 @@ fn cli_reports_errors_without_panicking() {
         "{stderr}"
     );
 }
+
+#[test]
+fn model_dir_with_a_bad_discovery_config_is_a_clear_error() {
+    let binary = env!("CARGO_BIN_EXE_rig3r");
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    let dir = tempfile::tempdir().unwrap();
+    let model = dir.path().join("model");
+    std::fs::create_dir(&model).unwrap();
+    for file in ["config.json", "model.safetensors"] {
+        std::fs::copy(shipped.join(file), model.join(file)).unwrap();
+    }
+    std::fs::write(model.join("discovery.json"), r#"{"threshold": -1}"#).unwrap();
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample-logs/5cam-15s.mcap");
+    for command in ["process", "eval"] {
+        let mut run = std::process::Command::new(binary);
+        run.arg(command).arg(&sample).arg("--model").arg(&model);
+        if command == "process" {
+            run.arg("-o").arg(dir.path().join("out.mcap"));
+        }
+        let output = run.output().unwrap();
+        assert!(!output.status.success(), "{command}");
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(
+            stderr.contains("discovery.json")
+                && stderr.contains("threshold must be a positive number")
+                && !stderr.contains("panicked"),
+            "{command}: {stderr}"
+        );
+    }
+}

@@ -6,6 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
+use rig3r::discovery::DiscoveryConfig;
 use rig3r::eval::run::{evaluate, held_out_set, EvalOptions, LogRole, PredictorChoice};
 use rig3r::log::LogReader;
 use rig3r::model::ModelConfig;
@@ -145,6 +146,50 @@ fn process_without_metadata_writes_the_discovered_rig() {
             .all(|f| f.camera == Some(camera.id)));
     }
     assert_eq!(rig.cameras[0].log_camera.as_deref(), Some("front"));
+
+    // The clustering comes from the options: tolerances wider than the rig's
+    // spread (tens of degrees) merge its cameras into one; a config that
+    // cannot work is refused.
+    let wide = DiscoveryConfig {
+        rotation_tolerance_deg: 1000.0,
+        centre_tolerance: 1000.0,
+        focal_tolerance: 1000.0,
+        ..DiscoveryConfig::default()
+    };
+    let merged = process(
+        &input,
+        &dir.path().join("merged.mcap"),
+        &mut predictor,
+        &ProcessOptions {
+            discovery: wide,
+            ..options.clone()
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    let merged_rig = merged.discovered_rig.as_ref().expect("a discovered rig");
+    assert_eq!(merged_rig.cameras.len(), 1, "{:?}", merged_rig.cameras);
+    let refused = process(
+        &input,
+        &dir.path().join("refused.mcap"),
+        &mut predictor,
+        &ProcessOptions {
+            discovery: DiscoveryConfig {
+                threshold: 0.0,
+                ..DiscoveryConfig::default()
+            },
+            ..options.clone()
+        },
+        |_, _| {},
+    );
+    match refused {
+        Err(e) => assert!(
+            e.to_string()
+                .contains("threshold must be a positive number"),
+            "{e}"
+        ),
+        Ok(_) => panic!("a zero threshold must be refused"),
+    }
 
     // The output carries it as MCAP metadata.
     let bytes = std::fs::read(&output).unwrap();

@@ -15,7 +15,10 @@
 //! frames all agree (a monocular or unordered input, whose rig raymaps are
 //! all the identity) stays one cluster.
 
+use std::path::Path;
+
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
+use serde::{Deserialize, Serialize};
 
 use crate::geometry::chordal_mean;
 
@@ -41,8 +44,11 @@ impl RigObservation {
     }
 }
 
-/// Tolerances of the distance and the merge threshold.
-#[derive(Debug, Clone, PartialEq)]
+/// Tolerances of the distance and the merge threshold. A model directory may
+/// carry its own in `discovery.json` ([`DiscoveryConfig::for_model_dir`]):
+/// how far one camera's frames spread in the rig raymaps depends on the model.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct DiscoveryConfig {
     /// Rotation difference (degrees) that counts as one unit of distance.
     pub rotation_tolerance_deg: f64,
@@ -70,6 +76,69 @@ impl Default for DiscoveryConfig {
             // In model units (mean scene depth = 1): 5% of the depth, 0.5 m in a
             // street 10 m deep; a stereo pair of 0.5 m still separates (distance 2).
             min_rig_scale: 0.05,
+        }
+    }
+}
+
+/// File in a model directory with that model's [`DiscoveryConfig`]; fields
+/// left out keep their defaults.
+pub const DISCOVERY_FILE: &str = "discovery.json";
+
+/// A model directory's `discovery.json` that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum DiscoveryConfigError {
+    #[error("{path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {reason}")]
+    Invalid { path: String, reason: String },
+}
+
+impl DiscoveryConfig {
+    /// The config of the model in `dir`: its `discovery.json`, or the defaults
+    /// when it has none.
+    pub fn for_model_dir(dir: &Path) -> Result<Self, DiscoveryConfigError> {
+        let path = dir.join(DISCOVERY_FILE);
+        let shown = path.display().to_string();
+        let text = match std::fs::read_to_string(&path) {
+            Ok(text) => text,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
+            Err(source) => {
+                return Err(DiscoveryConfigError::Io {
+                    path: shown,
+                    source,
+                })
+            }
+        };
+        let config: DiscoveryConfig =
+            serde_json::from_str(&text).map_err(|e| DiscoveryConfigError::Invalid {
+                path: shown.clone(),
+                reason: e.to_string(),
+            })?;
+        config
+            .validate()
+            .map_err(|reason| DiscoveryConfigError::Invalid {
+                path: shown,
+                reason,
+            })?;
+        Ok(config)
+    }
+
+    /// Every tolerance and the threshold must be positive and finite (a zero
+    /// tolerance would divide by zero, a zero threshold split every frame).
+    pub fn validate(&self) -> Result<(), String> {
+        let fields = [
+            ("rotation_tolerance_deg", self.rotation_tolerance_deg),
+            ("centre_tolerance", self.centre_tolerance),
+            ("focal_tolerance", self.focal_tolerance),
+            ("threshold", self.threshold),
+            ("min_rig_scale", self.min_rig_scale),
+        ];
+        match fields.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            Some((name, value)) => Err(format!("{name} must be a positive number, not {value}")),
+            None => Ok(()),
         }
     }
 }

@@ -23,7 +23,7 @@ use serde::Serialize;
 
 pub use cluster::{
     cluster, cluster_with_scale, distance, ClusterCamera, Clustering, DiscoveryConfig,
-    RigObservation,
+    DiscoveryConfigError, RigObservation, DISCOVERY_FILE,
 };
 
 use crate::pipeline::WindowCameras;

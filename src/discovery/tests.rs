@@ -288,3 +288,60 @@ fn run_discovery_joins_windows_of_different_scale() {
         assert!(estimate.rotation.angle_to(&truth.rotation).to_degrees() < 0.5);
     }
 }
+
+#[test]
+fn model_dir_discovery_config_reads_defaults_overrides_and_refuses_bad_files() {
+    use super::cluster::{DiscoveryConfigError, DISCOVERY_FILE};
+    let dir = tempfile::tempdir().expect("tempdir");
+    // No file: the defaults.
+    let config = DiscoveryConfig::for_model_dir(dir.path()).expect("no file");
+    assert_eq!(config, DiscoveryConfig::default());
+    // Fields left out keep their defaults.
+    std::fs::write(dir.path().join(DISCOVERY_FILE), r#"{"threshold": 3.0}"#).expect("write");
+    let config = DiscoveryConfig::for_model_dir(dir.path()).expect("partial file");
+    assert_eq!(
+        config,
+        DiscoveryConfig {
+            threshold: 3.0,
+            ..DiscoveryConfig::default()
+        }
+    );
+    // A written config reads back as it was.
+    let written = DiscoveryConfig {
+        rotation_tolerance_deg: 25.0,
+        centre_tolerance: 1.5,
+        ..DiscoveryConfig::default()
+    };
+    std::fs::write(
+        dir.path().join(DISCOVERY_FILE),
+        serde_json::to_string(&written).expect("json"),
+    )
+    .expect("write");
+    assert_eq!(
+        DiscoveryConfig::for_model_dir(dir.path()).expect("round trip"),
+        written
+    );
+    // Misspelt fields, bad JSON and values that cannot work are refused, naming the file.
+    for (text, expected) in [
+        (r#"{"treshold": 3.0}"#, "unknown field"),
+        ("{threshold: 3", "key must be a string"),
+        (
+            r#"{"threshold": 0.0}"#,
+            "threshold must be a positive number",
+        ),
+        (
+            r#"{"rotation_tolerance_deg": -10.0}"#,
+            "rotation_tolerance_deg must be a positive number",
+        ),
+    ] {
+        std::fs::write(dir.path().join(DISCOVERY_FILE), text).expect("write");
+        match DiscoveryConfig::for_model_dir(dir.path()) {
+            Err(e @ DiscoveryConfigError::Invalid { .. }) => {
+                let message = e.to_string();
+                assert!(message.contains(DISCOVERY_FILE), "{message}");
+                assert!(message.contains(expected), "{text}: {message}");
+            }
+            other => panic!("{text}: expected an invalid-config error, got {other:?}"),
+        }
+    }
+}

@@ -37,6 +37,7 @@ use super::metrics::{
     PointMetrics, PoseMetrics,
 };
 use super::truth::GroundTruth;
+use crate::discovery::DiscoveryConfig;
 use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
@@ -271,6 +272,9 @@ pub struct EvalReport {
     pub pose: Vec<PoseRow>,
     pub points: Vec<PointRow>,
     pub discovery: Vec<DiscoveryRow>,
+    /// The clustering the discovery rows used (the model directory's
+    /// `discovery.json`, else the defaults).
+    pub discovery_config: DiscoveryConfig,
     pub time: Vec<TimeRow>,
     pub notes: Vec<String>,
     pub total_s: f64,
@@ -643,7 +647,8 @@ fn mean(values: &[f64]) -> Option<f64> {
 
 /// The model, loaded once for all logs; the ground-truth double per log.
 enum Predictors {
-    Model(Box<ModelPredictor>),
+    /// With the model directory's discovery config.
+    Model(Box<ModelPredictor>, DiscoveryConfig),
     GroundTruth,
 }
 
@@ -655,10 +660,13 @@ impl Predictors {
             PredictorChoice::RandomWeights => {
                 let model = Rig3r::new_random(&ModelConfig::small(), 0, &device)
                     .map_err(|e| EvalError::Model(e.to_string()))?;
-                Predictors::Model(Box::new(ModelPredictor {
-                    model,
-                    name: "small preset, random weights (seed 0)".into(),
-                }))
+                Predictors::Model(
+                    Box::new(ModelPredictor {
+                        model,
+                        name: "small preset, random weights (seed 0)".into(),
+                    }),
+                    DiscoveryConfig::default(),
+                )
             }
             PredictorChoice::DefaultModel | PredictorChoice::ModelDir(_) => {
                 let dir = match choice {
@@ -673,17 +681,22 @@ impl Predictors {
                 }
                 let model = Rig3r::load_dir(&dir, &device)
                     .map_err(|e| EvalError::Model(format!("loading {}: {e}", dir.display())))?;
-                Predictors::Model(Box::new(ModelPredictor {
-                    model,
-                    name: dir.display().to_string(),
-                }))
+                let discovery = DiscoveryConfig::for_model_dir(&dir)
+                    .map_err(|e| EvalError::Model(e.to_string()))?;
+                Predictors::Model(
+                    Box::new(ModelPredictor {
+                        model,
+                        name: dir.display().to_string(),
+                    }),
+                    discovery,
+                )
             }
         })
     }
 
     fn name(&self) -> String {
         match self {
-            Predictors::Model(m) => m.name(),
+            Predictors::Model(m, _) => m.name(),
             Predictors::GroundTruth => "ground-truth raymaps (test double)".into(),
         }
     }
@@ -734,13 +747,14 @@ pub fn evaluate(
             }
             let first_pose_run = role.pose && label == "none";
             let mut gt_predictor;
-            let predictor: &mut dyn WindowPredictor = match &mut predictors {
-                Predictors::Model(model) => model.as_mut(),
-                Predictors::GroundTruth => {
-                    gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
-                    &mut gt_predictor
-                }
-            };
+            let (predictor, discovery): (&mut dyn WindowPredictor, DiscoveryConfig) =
+                match &mut predictors {
+                    Predictors::Model(model, discovery) => (model.as_mut(), discovery.clone()),
+                    Predictors::GroundTruth => {
+                        gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
+                        (&mut gt_predictor, DiscoveryConfig::default())
+                    }
+                };
             let mut sink = EvalSink {
                 truth: &truth,
                 scores: RunScores::default(),
@@ -753,6 +767,7 @@ pub fn evaluate(
                 window: options.window.clone(),
                 point_filter: crate::out::ConfidenceFilter::AtLeast(options.confidence_threshold),
                 rigid_rig,
+                discovery,
                 ..Default::default()
             };
             let output = scratch_output(run_index);
@@ -881,6 +896,10 @@ pub fn evaluate(
             run_agreement: mean(agreement),
         })
         .collect();
+    let discovery_config = match &predictors {
+        Predictors::Model(_, config) => config.clone(),
+        Predictors::GroundTruth => DiscoveryConfig::default(),
+    };
     Ok(EvalReport {
         predictor: predictors.name(),
         logs: options
@@ -891,6 +910,7 @@ pub fn evaluate(
         pose,
         points,
         discovery,
+        discovery_config,
         time,
         notes,
         total_s: started.elapsed().as_secs_f64(),
@@ -999,6 +1019,15 @@ impl fmt::Display for EvalReport {
         writeln!(
             f,
             "Rig discovery (Fig. 5a): metadata none, per window; run: the whole log's discovered rig"
+        )?;
+        let c = &self.discovery_config;
+        writeln!(
+            f,
+            "clustering: merge below {} x (rotation {} deg, centre {} of the rig scale, focal {}%)",
+            c.threshold,
+            c.rotation_tolerance_deg,
+            c.centre_tolerance,
+            c.focal_tolerance * 100.0
         )?;
         writeln!(
             f,

@@ -64,6 +64,9 @@ pub struct ProcessOptions {
     /// With rig metadata in a metric window, place the calibrated cameras of
     /// each timestep from one fused rig pose (`rigid::fuse_rig_timesteps`).
     pub rigid_rig: bool,
+    /// Clustering of rig discovery (runs without rig metadata); a model's
+    /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
+    pub discovery: DiscoveryConfig,
 }
 
 impl Default for ProcessOptions {
@@ -75,6 +78,7 @@ impl Default for ProcessOptions {
             point_filter: ConfidenceFilter::default(),
             model_name: String::new(),
             rigid_rig: true,
+            discovery: DiscoveryConfig::default(),
         }
     }
 }
@@ -217,6 +221,10 @@ pub fn process_with_sink(
     sink: &mut dyn WindowSink,
 ) -> Result<ProcessReport, PipelineError> {
     let started = Instant::now();
+    options
+        .discovery
+        .validate()
+        .map_err(|reason| PipelineError::Input(format!("rig discovery config: {reason}")))?;
     let mut times = StageTimes::default();
     let clock = Instant::now();
     let reader = LogReader::open(input)?;
@@ -278,7 +286,7 @@ pub fn process_with_sink(
         failures: 0,
         assumed_intrinsics: 0,
         // Without rig metadata the rig is discovered from the predicted rig raymaps.
-        discovery: (!metadata.rig).then(|| RigDiscovery::new(DiscoveryConfig::default())),
+        discovery: (!metadata.rig).then(|| RigDiscovery::new(options.discovery.clone())),
         rigid_rig: options.rigid_rig,
         rig_fused_frames: 0,
     };
