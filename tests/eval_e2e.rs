@@ -169,6 +169,8 @@ fn process_without_metadata_writes_the_discovered_rig() {
     .unwrap();
     let merged_rig = merged.discovered_rig.as_ref().expect("a discovered rig");
     assert_eq!(merged_rig.cameras.len(), 1, "{:?}", merged_rig.cameras);
+    assert_eq!(merged_rig.clustering.rotation_tolerance_deg, 1000.0);
+    assert_eq!(rig.clustering, DiscoveryConfig::default());
     let refused = process(
         &input,
         &dir.path().join("refused.mcap"),
@@ -204,6 +206,9 @@ fn process_without_metadata_writes_the_discovered_rig() {
     assert_eq!(cameras.as_array().unwrap().len(), 3);
     let assigned: serde_json::Value = serde_json::from_str(&record.metadata["frames"]).unwrap();
     assert_eq!(assigned.as_array().unwrap().len() as u64, frames);
+    let clustering: DiscoveryConfig =
+        serde_json::from_str(&record.metadata["clustering"]).unwrap();
+    assert_eq!(clustering, DiscoveryConfig::default());
 
     // With the rig given to the model there is nothing to discover.
     let with_rig = process(

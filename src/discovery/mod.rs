@@ -138,6 +138,8 @@ pub struct DiscoveredRig {
     /// best matching) to their channel: rig ID accuracy against the log's channels.
     pub channel_agreement_percent: Option<f64>,
     pub frames: Vec<FrameAssignment>,
+    /// The clustering that found these cameras (so an audit can rerun it).
+    pub clustering: DiscoveryConfig,
 }
 
 /// A run cluster: its member window clusters, normalized by their window's rig scale.
@@ -366,6 +368,7 @@ impl RigDiscovery {
             windows: self.windows,
             channel_agreement_percent,
             frames,
+            clustering: self.config,
         }
     }
 }

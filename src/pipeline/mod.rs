@@ -420,6 +420,7 @@ pub fn process_with_sink(
                 ("units".to_string(), rig.units.clone()),
                 ("windows".to_string(), rig.windows.to_string()),
                 ("frames".to_string(), to_json(&rig.frames)),
+                ("clustering".to_string(), to_json(&rig.clustering)),
             ]),
         ));
     }
