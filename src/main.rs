@@ -123,6 +123,11 @@ enum Command {
         /// keep their calibrated mounting.
         #[arg(long)]
         no_rigid_rig: bool,
+        /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
+        /// focal_tolerance, threshold, min_rig_scale), instead of the model directory's
+        /// discovery.json or the defaults.
+        #[arg(long, value_name = "FILE")]
+        discovery: Option<PathBuf>,
         /// Also write the run report as JSON here.
         #[arg(long)]
         report: Option<PathBuf>,
@@ -154,6 +159,11 @@ enum Command {
         /// default 1 scores every point on the image).
         #[arg(long, default_value_t = rig3r::eval::run::EVAL_CONFIDENCE_THRESHOLD)]
         confidence: f32,
+        /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
+        /// focal_tolerance, threshold, min_rig_scale), instead of the model directory's
+        /// discovery.json or the defaults.
+        #[arg(long, value_name = "FILE")]
+        discovery: Option<PathBuf>,
         /// Print JSON for machines.
         #[arg(long)]
         json: bool,
@@ -332,9 +342,13 @@ fn run(cli: Cli) -> Result<()> {
             frame_budget,
             confidence,
             no_rigid_rig,
+            discovery,
             report,
             rrd,
         } => {
+            let discovery = discovery
+                .map(|path| rig3r::discovery::DiscoveryConfig::from_file(&path))
+                .transpose()?;
             #[cfg(not(feature = "rerun"))]
             if rrd.is_some() {
                 bail!(
@@ -373,6 +387,8 @@ fn run(cli: Cli) -> Result<()> {
                 rigid_rig: !no_rigid_rig,
                 ..Default::default()
             };
+            // --discovery, else the model directory's discovery.json, else the defaults.
+            let mut model_discovery = None;
             let mut predictor: Box<dyn rig3r::pipeline::WindowPredictor> = if ground_truth_raymaps {
                 let info = LogReader::open(&log)?.info;
                 Box::new(rig3r::pipeline::GroundTruthPredictor::new(
@@ -398,12 +414,13 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 let model = rig3r::model::Rig3r::load_dir(&dir, &candle_core::Device::Cpu)
                     .with_context(|| format!("loading the model in {}", dir.display()))?;
-                options.discovery = rig3r::discovery::DiscoveryConfig::for_model_dir(&dir)?;
+                model_discovery = Some(rig3r::discovery::DiscoveryConfig::for_model_dir(&dir)?);
                 Box::new(rig3r::pipeline::ModelPredictor {
                     model,
                     name: dir.display().to_string(),
                 })
             };
+            options.discovery = discovery.or(model_discovery).unwrap_or_default();
             let bar = rig3r::util::progress::bar(0, "windows");
             let mut run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| {
                 rig3r::pipeline::process_with_sink(
@@ -475,9 +492,13 @@ fn run(cli: Cli) -> Result<()> {
             random_weights,
             ground_truth_raymaps,
             confidence,
+            discovery,
             json,
         } => {
             use rig3r::eval::run::PredictorChoice;
+            let discovery = discovery
+                .map(|path| rig3r::discovery::DiscoveryConfig::from_file(&path))
+                .transpose()?;
             let predictor = match (model, random_weights, ground_truth_raymaps) {
                 (_, _, true) => PredictorChoice::GroundTruth,
                 (_, true, _) => PredictorChoice::RandomWeights,
@@ -489,6 +510,7 @@ fn run(cli: Cli) -> Result<()> {
                 held_out.as_deref(),
                 predictor,
                 confidence,
+                discovery,
                 json,
             )?)
         }

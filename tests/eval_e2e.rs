@@ -206,8 +206,7 @@ fn process_without_metadata_writes_the_discovered_rig() {
     assert_eq!(cameras.as_array().unwrap().len(), 3);
     let assigned: serde_json::Value = serde_json::from_str(&record.metadata["frames"]).unwrap();
     assert_eq!(assigned.as_array().unwrap().len() as u64, frames);
-    let clustering: DiscoveryConfig =
-        serde_json::from_str(&record.metadata["clustering"]).unwrap();
+    let clustering: DiscoveryConfig = serde_json::from_str(&record.metadata["clustering"]).unwrap();
     assert_eq!(clustering, DiscoveryConfig::default());
 
     // With the rig given to the model there is nothing to discover.
@@ -248,5 +247,100 @@ fn eval_without_ground_truth_is_a_clear_error() {
     assert!(
         error.contains("no-extrinsics.mcap") && error.contains("ground"),
         "{error}"
+    );
+}
+
+#[test]
+fn cli_discovery_file_overrides_the_clustering_of_process_and_eval() {
+    let binary = env!("CARGO_BIN_EXE_rig3r");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("3cam.mcap");
+    let status = std::process::Command::new(binary)
+        .args([
+            "synth",
+            "--rig",
+            "3cam",
+            "--duration",
+            "2",
+            "--trajectory",
+            "curve",
+            "-o",
+        ])
+        .arg(&log)
+        .status()
+        .unwrap();
+    assert!(status.success());
+    // Tolerances far wider than the rig's tens of degrees: one camera.
+    let wide = dir.path().join("wide.json");
+    std::fs::write(
+        &wide,
+        r#"{"rotation_tolerance_deg": 1000, "centre_tolerance": 1000, "focal_tolerance": 1000}"#,
+    )
+    .unwrap();
+    let report = dir.path().join("report.json");
+    let output = std::process::Command::new(binary)
+        .arg("process")
+        .arg(&log)
+        .arg("-o")
+        .arg(dir.path().join("out.mcap"))
+        .args([
+            "--ground-truth-raymaps",
+            "--metadata",
+            "none",
+            "--discovery",
+        ])
+        .arg(&wide)
+        .arg("--report")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
+    let rig = &report["discovered_rig"];
+    assert_eq!(rig["cameras"].as_array().map(Vec::len), Some(1), "{rig}");
+    assert_eq!(rig["clustering"]["rotation_tolerance_deg"], 1000.0);
+
+    let output = std::process::Command::new(binary)
+        .arg("eval")
+        .arg(&log)
+        .args(["--ground-truth-raymaps", "--json", "--discovery"])
+        .arg(&wide)
+        .output()
+        .unwrap();
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+    assert_eq!(report["discovery_config"]["centre_tolerance"], 1000.0);
+    let row = &report["discovery"][0];
+    assert_eq!(row["cameras"], 3);
+    assert_eq!(row["mean_clusters"], 1.0, "{row}");
+    // One cluster for three equally used cameras: a third of the frames right.
+    let accuracy = row["rig_id_accuracy"].as_f64().unwrap();
+    assert!((accuracy - 100.0 / 3.0).abs() < 1.0, "{row}");
+
+    // A file that is not there is a clear error.
+    let output = std::process::Command::new(binary)
+        .arg("eval")
+        .arg(&log)
+        .args([
+            "--ground-truth-raymaps",
+            "--discovery",
+            "/nonexistent/discovery.json",
+        ])
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    assert!(
+        stderr.contains("/nonexistent/discovery.json") && !stderr.contains("panicked"),
+        "{stderr}"
     );
 }

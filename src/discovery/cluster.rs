@@ -101,17 +101,19 @@ impl DiscoveryConfig {
     /// when it has none.
     pub fn for_model_dir(dir: &Path) -> Result<Self, DiscoveryConfigError> {
         let path = dir.join(DISCOVERY_FILE);
+        if !path.exists() {
+            return Ok(Self::default());
+        }
+        Self::from_file(&path)
+    }
+
+    /// A config file (JSON; fields left out keep their defaults), validated.
+    pub fn from_file(path: &Path) -> Result<Self, DiscoveryConfigError> {
         let shown = path.display().to_string();
-        let text = match std::fs::read_to_string(&path) {
-            Ok(text) => text,
-            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Self::default()),
-            Err(source) => {
-                return Err(DiscoveryConfigError::Io {
-                    path: shown,
-                    source,
-                })
-            }
-        };
+        let text = std::fs::read_to_string(path).map_err(|source| DiscoveryConfigError::Io {
+            path: shown.clone(),
+            source,
+        })?;
         let config: DiscoveryConfig =
             serde_json::from_str(&text).map_err(|e| DiscoveryConfigError::Invalid {
                 path: shown.clone(),

@@ -202,6 +202,9 @@ pub struct EvalOptions {
     pub window: WindowConfig,
     /// Points below this confidence are left out of the pointmap metrics.
     pub confidence_threshold: f32,
+    /// Clustering of the discovery rows instead of the model's own
+    /// (`discovery.json` in its directory, else the defaults).
+    pub discovery: Option<DiscoveryConfig>,
 }
 
 /// Default confidence threshold of the pointmap table: every predicted
@@ -217,6 +220,7 @@ impl EvalOptions {
             predictor,
             window: WindowConfig::default(),
             confidence_threshold: EVAL_CONFIDENCE_THRESHOLD,
+            discovery: None,
         }
     }
 }
@@ -722,6 +726,11 @@ pub fn evaluate(
 ) -> Result<EvalReport, EvalError> {
     let started = Instant::now();
     let mut predictors = Predictors::load(&options.predictor)?;
+    if let Some(config) = &options.discovery {
+        config
+            .validate()
+            .map_err(|reason| EvalError::Input(format!("rig discovery config: {reason}")))?;
+    }
     let mut notes = Vec::new();
     // Per setting label: (scores of all runs, logs, total seconds).
     let mut by_setting: BTreeMap<&str, (RunScores, usize, f64, usize)> = BTreeMap::new();
@@ -749,10 +758,19 @@ pub fn evaluate(
             let mut gt_predictor;
             let (predictor, discovery): (&mut dyn WindowPredictor, DiscoveryConfig) =
                 match &mut predictors {
-                    Predictors::Model(model, discovery) => (model.as_mut(), discovery.clone()),
+                    Predictors::Model(model, discovery) => (
+                        model.as_mut(),
+                        options
+                            .discovery
+                            .clone()
+                            .unwrap_or_else(|| discovery.clone()),
+                    ),
                     Predictors::GroundTruth => {
                         gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
-                        (&mut gt_predictor, DiscoveryConfig::default())
+                        (
+                            &mut gt_predictor,
+                            options.discovery.clone().unwrap_or_default(),
+                        )
                     }
                 };
             let mut sink = EvalSink {
@@ -896,9 +914,9 @@ pub fn evaluate(
             run_agreement: mean(agreement),
         })
         .collect();
-    let discovery_config = match &predictors {
-        Predictors::Model(_, config) => config.clone(),
-        Predictors::GroundTruth => DiscoveryConfig::default(),
+    let discovery_config = match (&options.discovery, &predictors) {
+        (Some(config), _) | (None, Predictors::Model(_, config)) => config.clone(),
+        (None, Predictors::GroundTruth) => DiscoveryConfig::default(),
     };
     Ok(EvalReport {
         predictor: predictors.name(),
@@ -1075,6 +1093,7 @@ pub fn run_cli(
     held_out: Option<&Path>,
     predictor: PredictorChoice,
     confidence_threshold: f32,
+    discovery: Option<DiscoveryConfig>,
     json: bool,
 ) -> Result<(), EvalError> {
     crate::model::tune_allocator();
@@ -1101,6 +1120,7 @@ pub fn run_cli(
     }
     let mut options = EvalOptions::new(all, predictor);
     options.confidence_threshold = confidence_threshold;
+    options.discovery = discovery;
     let report = evaluate(&options, |line| tracing::info!("{line}"))?;
     if json {
         let text = serde_json::to_string_pretty(&report)
