@@ -1,10 +1,11 @@
-//! The shipped default model (models/default) loads, runs the main job, and
-//! `eval` on one held-out log reproduces the numbers its model card records
-//! for that log (models/default/card-check.json, written by the same eval).
+//! The shipped models load, the default (models/default) runs the main job,
+//! and `eval` on held-out logs reproduces the numbers each model card records
+//! (card-check.json in the model directory, written by the same eval): the
+//! default and the metadata-free model (models/metadata-free).
 
 use std::path::Path;
 
-use rig3r::eval::run::{evaluate, held_out_set, EvalOptions, PredictorChoice};
+use rig3r::eval::run::{evaluate, held_out_set, EvalOptions, LogRole, PredictorChoice};
 use rig3r::model::Rig3r;
 use rig3r::pipeline::{process, ModelPredictor, ProcessOptions};
 use rig3r::synth::synthesize;
@@ -13,23 +14,28 @@ fn model_dir() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default")
 }
 
-#[test]
-fn shipped_model_reproduces_its_model_card_on_one_held_out_log() {
-    let card: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(model_dir().join("card-check.json")).expect("card-check.json"),
-    )
-    .expect("json");
+/// The held-out log named `file_name`, synthesized into `dir`, with its role.
+fn held_out_log(dir: &Path, file_name: &str) -> (std::path::PathBuf, LogRole) {
     let log = held_out_set()
         .into_iter()
-        .find(|l| l.file_name == card["log"].as_str().unwrap_or_default())
-        .expect("held-out log");
-    let dir = tempfile::tempdir().unwrap();
-    let path = dir.path().join(&log.file_name);
+        .find(|l| l.file_name == file_name)
+        .unwrap_or_else(|| panic!("{file_name} is not a held-out log"));
+    let path = dir.join(&log.file_name);
     synthesize(&log.config, &path, |_, _| {}).unwrap();
-    let options = EvalOptions::new(
-        vec![(path, log.role)],
-        PredictorChoice::ModelDir(model_dir()),
-    );
+    (path, log.role)
+}
+
+/// `eval` reproduces the model directory's card-check.json: mAA@30 of the
+/// pose rows on one held-out log and, where recorded, rig ID accuracy on one
+/// held-out discovery log (with the directory's discovery.json).
+fn check_card(model: &Path) {
+    let card: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(model.join("card-check.json")).expect("card-check.json"),
+    )
+    .expect("json");
+    let dir = tempfile::tempdir().unwrap();
+    let log = held_out_log(dir.path(), card["log"].as_str().unwrap_or_default());
+    let options = EvalOptions::new(vec![log], PredictorChoice::ModelDir(model.to_path_buf()));
     let report = evaluate(&options, |_| {}).unwrap();
     for key in ["none", "all", "all-raw"] {
         let measured = report
@@ -40,9 +46,40 @@ fn shipped_model_reproduces_its_model_card_on_one_held_out_log() {
         let recorded = card["maa30"][key].as_f64().expect("recorded mAA");
         assert!(
             (measured - recorded).abs() < 0.05,
-            "{key}: mAA@30 {measured} here, {recorded} in the model card"
+            "{}: {key}: mAA@30 {measured} here, {recorded} in the model card",
+            model.display()
         );
     }
+    if let Some(rig_id) = card.get("rig_id") {
+        let log = held_out_log(dir.path(), rig_id["log"].as_str().unwrap_or_default());
+        let options = EvalOptions::new(vec![log], PredictorChoice::ModelDir(model.to_path_buf()));
+        let report = evaluate(&options, |_| {}).unwrap();
+        let row = report.discovery.first().expect("a discovery row");
+        let measured = row.rig_id_accuracy.expect("rig ID accuracy");
+        let recorded = rig_id["accuracy"].as_f64().expect("recorded rig ID");
+        assert!(
+            (measured - recorded).abs() < 0.05,
+            "{}: rig ID {measured} here, {recorded} in the model card",
+            model.display()
+        );
+    }
+}
+
+#[test]
+fn shipped_model_reproduces_its_model_card_on_one_held_out_log() {
+    check_card(&model_dir());
+}
+
+#[test]
+fn metadata_free_model_reproduces_its_model_card_on_held_out_logs() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/metadata-free");
+    let discovery = rig3r::discovery::DiscoveryConfig::for_model_dir(&dir).expect("discovery.json");
+    assert_ne!(
+        discovery,
+        rig3r::discovery::DiscoveryConfig::default(),
+        "the metadata-free model ships its own clustering"
+    );
+    check_card(&dir);
 }
 
 #[test]
