@@ -84,7 +84,8 @@ impl Default for DiscoveryConfig {
 /// left out keep their defaults.
 pub const DISCOVERY_FILE: &str = "discovery.json";
 
-/// A model directory's `discovery.json` that cannot be used.
+/// A discovery config file (a model directory's `discovery.json`, or
+/// `--discovery FILE`) that cannot be used.
 #[derive(Debug, thiserror::Error)]
 pub enum DiscoveryConfigError {
     #[error("{path}: {source}")]
