@@ -250,6 +250,15 @@ fn eval_without_ground_truth_is_a_clear_error() {
     );
 }
 
+/// A finished command must have succeeded; its stderr says why not.
+fn assert_success(output: &std::process::Output) {
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+}
+
 #[test]
 fn cli_discovery_file_overrides_the_clustering_of_process_and_eval() {
     let binary = env!("CARGO_BIN_EXE_rig3r");
@@ -294,11 +303,7 @@ fn cli_discovery_file_overrides_the_clustering_of_process_and_eval() {
         .arg(&report)
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert_success(&output);
     let report: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&report).unwrap()).unwrap();
     let rig = &report["discovered_rig"];
@@ -312,11 +317,7 @@ fn cli_discovery_file_overrides_the_clustering_of_process_and_eval() {
         .arg(&wide)
         .output()
         .unwrap();
-    assert!(
-        output.status.success(),
-        "{}",
-        String::from_utf8_lossy(&output.stderr)
-    );
+    assert_success(&output);
     let report: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
     assert_eq!(report["discovery_config"]["centre_tolerance"], 1000.0);
     let row = &report["discovery"][0];

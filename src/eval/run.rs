@@ -726,11 +726,11 @@ pub fn evaluate(
 ) -> Result<EvalReport, EvalError> {
     let started = Instant::now();
     let mut predictors = Predictors::load(&options.predictor)?;
-    if let Some(config) = &options.discovery {
-        config
-            .validate()
-            .map_err(|reason| EvalError::Input(format!("rig discovery config: {reason}")))?;
-    }
+    // The override, else the model directory's; `process_with_sink` validates it.
+    let discovery_config = match (&options.discovery, &predictors) {
+        (Some(config), _) | (None, Predictors::Model(_, config)) => config.clone(),
+        (None, Predictors::GroundTruth) => DiscoveryConfig::default(),
+    };
     let mut notes = Vec::new();
     // Per setting label: (scores of all runs, logs, total seconds).
     let mut by_setting: BTreeMap<&str, (RunScores, usize, f64, usize)> = BTreeMap::new();
@@ -756,23 +756,13 @@ pub fn evaluate(
             }
             let first_pose_run = role.pose && label == "none";
             let mut gt_predictor;
-            let (predictor, discovery): (&mut dyn WindowPredictor, DiscoveryConfig) =
-                match &mut predictors {
-                    Predictors::Model(model, discovery) => (
-                        model.as_mut(),
-                        options
-                            .discovery
-                            .clone()
-                            .unwrap_or_else(|| discovery.clone()),
-                    ),
-                    Predictors::GroundTruth => {
-                        gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
-                        (
-                            &mut gt_predictor,
-                            options.discovery.clone().unwrap_or_default(),
-                        )
-                    }
-                };
+            let predictor: &mut dyn WindowPredictor = match &mut predictors {
+                Predictors::Model(model, _) => model.as_mut(),
+                Predictors::GroundTruth => {
+                    gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
+                    &mut gt_predictor
+                }
+            };
             let mut sink = EvalSink {
                 truth: &truth,
                 scores: RunScores::default(),
@@ -785,7 +775,7 @@ pub fn evaluate(
                 window: options.window.clone(),
                 point_filter: crate::out::ConfidenceFilter::AtLeast(options.confidence_threshold),
                 rigid_rig,
-                discovery,
+                discovery: discovery_config.clone(),
                 ..Default::default()
             };
             let output = scratch_output(run_index);
@@ -914,10 +904,6 @@ pub fn evaluate(
             run_agreement: mean(agreement),
         })
         .collect();
-    let discovery_config = match (&options.discovery, &predictors) {
-        (Some(config), _) | (None, Predictors::Model(_, config)) => config.clone(),
-        (None, Predictors::GroundTruth) => DiscoveryConfig::default(),
-    };
     Ok(EvalReport {
         predictor: predictors.name(),
         logs: options
