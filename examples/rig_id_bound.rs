@@ -1,6 +1,6 @@
 //! Whether rig ID is limited by the clustering or by the rig raymaps: runs
 //! logs with no metadata (as `eval`'s discovery rows do) and scores each
-//! window's frames three ways against their true cameras:
+//! window's frames several ways against their true cameras:
 //! - `model's`: the clustering `process` would use with this model (its
 //!   directory's `discovery.json`, else `DiscoveryConfig::default()`);
 //! - `oracle k`: the same average-linkage clustering cut where it gives the
@@ -10,19 +10,43 @@
 //! - `xS`: the model's clustering with its merge threshold times S (every
 //!   tolerance scaled alike), for each S of `--scales` (default 2,3): a
 //!   setting that could ship with a model whose frames of one camera spread
-//!   wider. Each with the mean number of clusters per window, which must stay
-//!   1 on monocular logs.
+//!   wider;
+//! - `K passes (mode)`, with `--passes K`: the model's clustering on pairwise
+//!   distances averaged over K model runs of the window (the first as
+//!   `process` runs it, the others varied by `--pass-mode`): whether test-time
+//!   augmentation would help discovery.
 //!
-//! `cargo run --release --example rig_id_bound -- MODEL_DIR [--scales 2,3,4] LOG...`
+//! Each with the mean number of clusters per window, which must stay 1 on
+//! monocular logs.
+//!
+//! `cargo run --release --example rig_id_bound -- MODEL_DIR [--passes K] [--pass-mode reference|labels|flip] [--scales 2,3,4] LOG...`
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use rig3r::discovery::{cluster, observation, Clustering, DiscoveryConfig, RigObservation};
+use rig3r::discovery::{
+    cluster, cluster_distances, distance_matrix, observation, rig_scale, Clustering,
+    DiscoveryConfig, RigObservation,
+};
 use rig3r::eval::metrics::rig_id_accuracy;
 use rig3r::model::Rig3r;
-use rig3r::pipeline::predict::ModelPredictor;
-use rig3r::pipeline::{process_with_sink, PipelineError, ProcessOptions, WindowOutput, WindowSink};
+use rig3r::pipeline::predict::{ModelPredictor, WindowPredictor};
+use rig3r::pipeline::{
+    decode_window, process_with_sink, PipelineError, ProcessOptions, WindowOutput, WindowSink,
+};
 use rig3r::rig::MetadataSelection;
+
+/// How the extra passes of `--passes` vary the model's input.
+#[derive(Clone, Copy, PartialEq)]
+enum PassMode {
+    /// Another frame of the window first, as the reference.
+    Reference,
+    /// Same order; the other frames get other position labels (distinct, from
+    /// 1..64, ascending, as in training).
+    Labels,
+    /// Every image mirrored left-right: the rig mirrors too, and a reflection
+    /// keeps the distances between rotations and between centres.
+    Flip,
+}
 
 /// Rig ID accuracies (percent) and cluster counts of the windows, for one clustering.
 type Scores = (Vec<f64>, Vec<f64>);
@@ -33,6 +57,10 @@ type Scores = (Vec<f64>, Vec<f64>);
 struct Bound {
     config: DiscoveryConfig,
     scales: Vec<f64>,
+    /// Model passes per window for the `passes` column (1: no such column).
+    passes: usize,
+    pass_mode: PassMode,
+    predictor: ModelPredictor,
     by_cameras: BTreeMap<usize, Vec<Scores>>,
 }
 
@@ -54,6 +82,106 @@ fn cut_at(observations: &[RigObservation], k: usize, config: &DiscoveryConfig) -
         } else {
             high = trial.threshold;
         }
+    }
+}
+
+impl Bound {
+    /// The model's clustering on distances averaged over `passes` model runs,
+    /// each with another frame of the window moved to the front as the
+    /// reference: the rig raymaps of the runs are in different frames, but
+    /// the distance between two frames' cameras does not depend on it.
+    fn multi_pass(
+        &mut self,
+        output: &WindowOutput<'_>,
+        decoded: &[usize],
+        observations: &[RigObservation],
+    ) -> Result<Clustering, PipelineError> {
+        let window = output.window;
+        let frames = &output.cameras.frames;
+        let keys: Vec<(usize, usize)> = decoded
+            .iter()
+            .map(|&f| (frames[f].timestep, frames[f].camera))
+            .collect();
+        let scale = rig_scale(observations, self.config.min_rig_scale);
+        let mut sum = distance_matrix(observations, scale, &self.config);
+        let mut runs = 1.0;
+        let n = window.frames.len();
+        for pass in 1..self.passes {
+            let mut permuted = window.clone();
+            match self.pass_mode {
+                PassMode::Reference => {
+                    let reference = pass * n / self.passes;
+                    let mut order: Vec<usize> = vec![reference];
+                    order.extend((0..n).filter(|&k| k != reference));
+                    permuted.frames = order
+                        .iter()
+                        .enumerate()
+                        .map(|(position, &k)| {
+                            let mut frame = window.frames[k].clone();
+                            frame.metadata.frame_index = position;
+                            frame
+                        })
+                        .collect();
+                }
+                PassMode::Labels => {
+                    // xorshift64, seeded by the pass: reproducible labels.
+                    let mut state = (pass as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
+                    let mut pool: Vec<usize> = (1..64).collect();
+                    let mut labels = Vec::new();
+                    for _ in 1..n.min(64) {
+                        state ^= state << 13;
+                        state ^= state >> 7;
+                        state ^= state << 17;
+                        let k = (state % pool.len() as u64) as usize;
+                        labels.push(pool.swap_remove(k));
+                    }
+                    labels.sort_unstable();
+                    for (frame, label) in permuted.frames.iter_mut().skip(1).zip(labels) {
+                        frame.metadata.frame_index = label;
+                    }
+                }
+                PassMode::Flip => {
+                    let width = self.predictor.config().image_width;
+                    for frame in permuted.frames.iter_mut() {
+                        for row in frame.image.chunks_mut(width) {
+                            row.reverse();
+                        }
+                        for row in frame.valid.chunks_mut(width) {
+                            row.reverse();
+                        }
+                    }
+                }
+            }
+            let predictions = self.predictor.predict(&permuted)?;
+            let cameras = decode_window(&permuted, &predictions, None)?;
+            let found: Option<Vec<RigObservation>> = keys
+                .iter()
+                .map(|key| {
+                    cameras
+                        .frames
+                        .iter()
+                        .find(|f| (f.timestep, f.camera) == *key)
+                        .and_then(|f| observation(f, None))
+                })
+                .collect();
+            let Some(pass_observations) = found else {
+                continue;
+            };
+            let pass_scale = rig_scale(&pass_observations, self.config.min_rig_scale);
+            let d = distance_matrix(&pass_observations, pass_scale, &self.config);
+            for (row, pass_row) in sum.iter_mut().zip(&d) {
+                for (value, pass_value) in row.iter_mut().zip(pass_row) {
+                    *value += pass_value;
+                }
+            }
+            runs += 1.0;
+        }
+        for row in &mut sum {
+            for value in row.iter_mut() {
+                *value /= runs;
+            }
+        }
+        Ok(cluster_distances(observations, sum, scale, &self.config))
     }
 }
 
@@ -89,6 +217,9 @@ impl WindowSink for Bound {
             cut_at(&observations, k, &config),
             cut_at(&observations, k, &rotation_only),
         ];
+        if self.passes > 1 {
+            clusterings.push(self.multi_pass(output, &discovery.frames, &observations)?);
+        }
         for scale in &self.scales {
             let wider = DiscoveryConfig {
                 threshold: config.threshold * scale,
@@ -111,10 +242,29 @@ impl WindowSink for Bound {
 }
 
 fn main() -> anyhow::Result<()> {
-    let usage = "usage: rig_id_bound MODEL_DIR [--scales 2,3,4] LOG...";
+    let usage = "usage: rig_id_bound MODEL_DIR [--passes K] [--pass-mode reference|labels|flip] [--scales 2,3,4] LOG...";
     let mut args = std::env::args().skip(1).peekable();
     let dir = args.next().ok_or_else(|| anyhow::anyhow!(usage))?;
     let mut scales = vec![2.0, 3.0];
+    let mut passes = 1;
+    if args.peek().map(String::as_str) == Some("--passes") {
+        args.next();
+        let value = args.next().ok_or_else(|| anyhow::anyhow!(usage))?;
+        passes = value
+            .parse::<usize>()
+            .map_err(|e| anyhow::anyhow!("--passes {value}: {e}"))?;
+        anyhow::ensure!(passes >= 1, "--passes {value}: at least 1");
+    }
+    let mut pass_mode = PassMode::Reference;
+    if args.peek().map(String::as_str) == Some("--pass-mode") {
+        args.next();
+        pass_mode = match args.next().as_deref() {
+            Some("reference") => PassMode::Reference,
+            Some("labels") => PassMode::Labels,
+            Some("flip") => PassMode::Flip,
+            other => anyhow::bail!("--pass-mode {other:?}: reference, labels or flip; {usage}"),
+        };
+    }
     if args.peek().map(String::as_str) == Some("--scales") {
         args.next();
         let list = args.next().ok_or_else(|| anyhow::anyhow!(usage))?;
@@ -139,6 +289,12 @@ fn main() -> anyhow::Result<()> {
     let mut bound = Bound {
         config: config.clone(),
         scales: scales.clone(),
+        passes,
+        pass_mode,
+        predictor: ModelPredictor {
+            model: Rig3r::load_dir(Path::new(&dir), &candle_core::Device::Cpu)?,
+            name: dir.clone(),
+        },
         by_cameras: BTreeMap::new(),
     };
     let scratch = std::env::temp_dir().join(format!("rig_id_bound-{}.mcap", std::process::id()));
@@ -164,6 +320,14 @@ fn main() -> anyhow::Result<()> {
         "oracle k".into(),
         "oracle k, rotation only".into(),
     ];
+    if passes > 1 {
+        let mode = match pass_mode {
+            PassMode::Reference => "references",
+            PassMode::Labels => "labels",
+            PassMode::Flip => "flip",
+        };
+        columns.push(format!("{passes} passes ({mode})"));
+    }
     columns.extend(scales.iter().map(|s| format!("x{s}")));
     println!(
         "cameras  windows  rig ID % (mean clusters per window): {}",

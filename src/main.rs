@@ -476,6 +476,22 @@ fn run(cli: Cli) -> Result<()> {
                 run.metadata,
                 run.scale_note
             );
+            if let Some(rig) = &run.discovered_rig {
+                let agreement = rig.channel_agreement_percent.map_or_else(String::new, |p| {
+                    format!("; {p:.1}% of frames agree with their channels")
+                });
+                let dropped = match rig.dropped_cameras {
+                    0 => String::new(),
+                    1 => "; 1 cluster without frames left out".to_string(),
+                    n => format!("; {n} clusters without frames left out"),
+                };
+                println!(
+                    "discovered rig: {} cameras over {} windows, in {}{agreement}{dropped}",
+                    rig.cameras.len(),
+                    rig.windows,
+                    rig.units
+                );
+            }
             for (stage, seconds, share) in run.times.shares() {
                 println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
             }

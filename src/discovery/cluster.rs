@@ -233,16 +233,21 @@ pub fn cluster_with_scale(
     scale: f64,
     config: &DiscoveryConfig,
 ) -> Clustering {
+    cluster_distances(
+        observations,
+        distance_matrix(observations, scale, config),
+        scale,
+        config,
+    )
+}
+
+/// Pairwise [`distance`]s of the observations (symmetric, zero diagonal).
+pub fn distance_matrix(
+    observations: &[RigObservation],
+    scale: f64,
+    config: &DiscoveryConfig,
+) -> Vec<Vec<f64>> {
     let count = observations.len();
-    if count == 0 {
-        return Clustering {
-            labels: Vec::new(),
-            cameras: Vec::new(),
-            rig_scale: scale,
-        };
-    }
-    // Pairwise distances (upper triangle mirrored), then Lance-Williams updates
-    // for weighted average linkage.
     let mut d = vec![vec![0.0f64; count]; count];
     for i in 0..count {
         for j in i + 1..count {
@@ -251,6 +256,32 @@ pub fn cluster_with_scale(
             d[j][i] = value;
         }
     }
+    d
+}
+
+/// [`cluster_with_scale`] on given pairwise distances `d` of the observations
+/// (e.g. averaged over several model passes); the observations still give
+/// the clusters' cameras. A `d` that is not `observations.len()` square is
+/// replaced by [`distance_matrix`].
+pub fn cluster_distances(
+    observations: &[RigObservation],
+    mut d: Vec<Vec<f64>>,
+    scale: f64,
+    config: &DiscoveryConfig,
+) -> Clustering {
+    let count = observations.len();
+    if count == 0 {
+        return Clustering {
+            labels: Vec::new(),
+            cameras: Vec::new(),
+            rig_scale: scale,
+        };
+    }
+    if d.len() != count || d.iter().any(|row| row.len() != count) {
+        debug_assert!(false, "distance matrix does not match the observations");
+        d = distance_matrix(observations, scale, config);
+    }
+    // Lance-Williams updates for weighted average linkage.
     let mut weight: Vec<f64> = observations.iter().map(|o| o.weight.max(1e-12)).collect();
     let mut active: Vec<bool> = vec![true; count];
     let mut root: Vec<usize> = (0..count).collect();

@@ -22,8 +22,9 @@ use nalgebra::{Isometry3, Translation3};
 use serde::Serialize;
 
 pub use cluster::{
-    cluster, cluster_with_scale, distance, ClusterCamera, Clustering, DiscoveryConfig,
-    DiscoveryConfigError, RigObservation, DISCOVERY_FILE,
+    cluster, cluster_distances, cluster_with_scale, distance, distance_matrix, rig_scale,
+    ClusterCamera, Clustering, DiscoveryConfig, DiscoveryConfigError, RigObservation,
+    DISCOVERY_FILE,
 };
 
 use crate::pipeline::WindowCameras;
@@ -137,6 +138,9 @@ pub struct DiscoveredRig {
     /// Percent of frames whose discovered camera is matched (one-to-one, the
     /// best matching) to their channel: rig ID accuracy against the log's channels.
     pub channel_agreement_percent: Option<f64>,
+    /// Clusters left out because no frame was assigned to them (every frame
+    /// they held was first seen, and assigned, in another cluster).
+    pub dropped_cameras: usize,
     pub frames: Vec<FrameAssignment>,
     /// The clustering that found these cameras (so an audit can rerun it).
     pub clustering: DiscoveryConfig,
@@ -268,15 +272,35 @@ impl RigDiscovery {
             .filter_map(|&k| self.clusters[k].prototype.clone())
             .collect();
         let merged = cluster_with_scale(&prototypes, 1.0, &self.config);
-        let mut final_of_run: BTreeMap<usize, usize> = BTreeMap::new();
+        let mut merged_of_run: BTreeMap<usize, usize> = BTreeMap::new();
         for (&k, &label) in live.iter().zip(&merged.labels) {
-            final_of_run.insert(k, label);
+            merged_of_run.insert(k, label);
         }
-        let mut cameras = Vec::with_capacity(merged.cameras.len());
-        for id in 0..merged.cameras.len() {
+        // A merged cluster can end up with no frame: each of its frames was first seen, and
+        // assigned, in an earlier window where it fell into another cluster. Such a camera
+        // has nothing to show, so it is left out and the others keep their order; camera 0
+        // (the rig origin) stays whatever it holds.
+        let mut assigned = vec![0usize; merged.cameras.len()];
+        for &(_, run) in self.frames.values() {
+            if let Some(&m) = run.and_then(|r| merged_of_run.get(&r)) {
+                if let Some(n) = assigned.get_mut(m) {
+                    *n += 1;
+                }
+            }
+        }
+        let kept: Vec<usize> = (0..merged.cameras.len())
+            .filter(|&m| m == 0 || assigned[m] > 0)
+            .collect();
+        let dropped_cameras = merged.cameras.len() - kept.len();
+        let final_of_run: BTreeMap<usize, usize> = merged_of_run
+            .iter()
+            .filter_map(|(&k, m)| kept.binary_search(m).ok().map(|id| (k, id)))
+            .collect();
+        let mut cameras = Vec::with_capacity(kept.len());
+        for (id, &m) in kept.iter().enumerate() {
             let runs: Vec<&RunCluster> = live
                 .iter()
-                .filter(|k| final_of_run.get(k) == Some(&id))
+                .filter(|k| merged_of_run.get(k) == Some(&m))
                 .map(|&k| &self.clusters[k])
                 .collect();
             let members: Vec<&(RigObservation, Option<f64>)> =
@@ -367,6 +391,7 @@ impl RigDiscovery {
             },
             windows: self.windows,
             channel_agreement_percent,
+            dropped_cameras,
             frames,
             clustering: self.config,
         }

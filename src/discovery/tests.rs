@@ -290,6 +290,76 @@ fn run_discovery_joins_windows_of_different_scale() {
 }
 
 #[test]
+fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
+    // Window 1 sees the same frames as window 0, but puts camera 2 somewhere else: that
+    // cluster is a run cluster of its own, yet each of its frames was already assigned in
+    // window 0. The rig has the three cameras that hold frames, numbered without a gap.
+    let rig = rig_of(RigPreset::Front3);
+    let mut discovery = super::RigDiscovery::new(DiscoveryConfig::default());
+    // Same centre (the window's rig scale, and so the other cameras, stay as in window 0),
+    // turned to face backwards.
+    let elsewhere = Isometry3::from_parts(
+        rig[2].0.translation,
+        UnitQuaternion::from_axis_angle(&Vector3::y_axis(), 2.5),
+    );
+    for window in 0..2 {
+        let mut frames = Vec::new();
+        for timestep in 0..3 {
+            for (camera, (rig_from_cam, focal)) in rig.iter().enumerate() {
+                let pose = if window == 1 && camera == 2 {
+                    elsewhere
+                } else {
+                    *rig_from_cam
+                };
+                frames.push(decoded(camera, timestep, Some(pose), *focal));
+            }
+        }
+        let cameras = crate::pipeline::WindowCameras {
+            window,
+            frames,
+            metres_per_unit: None,
+            metric: false,
+            failures: Vec::new(),
+            assumed_intrinsics: 0,
+        };
+        assert_eq!(discovery.add(&cameras).clustering.cameras.len(), 3);
+    }
+    let names: Vec<String> = ["front", "front_left", "front_right"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    let found = discovery.finish(&names);
+    assert_eq!(found.dropped_cameras, 1);
+    assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
+    for (id, camera) in found.cameras.iter().enumerate() {
+        assert_eq!(camera.id, id);
+        assert_eq!(camera.frames, 3, "{camera:?}");
+    }
+    assert_eq!(found.frames.len(), 9);
+    assert!(found
+        .frames
+        .iter()
+        .all(|f| f.camera.is_some_and(|c| c < found.cameras.len())));
+    assert_eq!(found.channel_agreement_percent, Some(100.0));
+    // Nothing of the stray cluster leaks into the cameras that stay.
+    let front_right = found
+        .cameras
+        .iter()
+        .find(|c| c.log_camera.as_deref() == Some("front_right"))
+        .expect("front_right found");
+    assert_eq!(front_right.log_camera_share_percent, Some(100.0));
+    let truth = rig[2].0.rotation;
+    assert!(
+        front_right
+            .rig_from_cam()
+            .rotation
+            .angle_to(&truth)
+            .to_degrees()
+            < 0.5
+    );
+}
+
+#[test]
 fn model_dir_discovery_config_reads_defaults_overrides_and_refuses_bad_files() {
     use super::cluster::{DiscoveryConfigError, DISCOVERY_FILE};
     let dir = tempfile::tempdir().expect("tempdir");

@@ -421,6 +421,10 @@ pub fn process_with_sink(
                 ("windows".to_string(), rig.windows.to_string()),
                 ("frames".to_string(), to_json(&rig.frames)),
                 ("clustering".to_string(), to_json(&rig.clustering)),
+                (
+                    "dropped_cameras".to_string(),
+                    rig.dropped_cameras.to_string(),
+                ),
             ]),
         ));
     }
