@@ -480,11 +480,19 @@ fn run(cli: Cli) -> Result<()> {
                 let agreement = rig.channel_agreement_percent.map_or_else(String::new, |p| {
                     format!("; {p:.1}% of frames agree with their channels")
                 });
-                let dropped = match rig.dropped_cameras {
-                    0 => String::new(),
-                    1 => "; 1 cluster without frames left out".to_string(),
-                    n => format!("; {n} clusters without frames left out"),
-                };
+                let plural = |n: usize| if n == 1 { "" } else { "s" };
+                let mut dropped = String::new();
+                if rig.absorbed_cameras > 0 {
+                    let n = rig.absorbed_cameras;
+                    dropped += &format!(
+                        "; {n} cluster{} seen in too few windows joined the nearest camera",
+                        plural(n)
+                    );
+                }
+                if rig.dropped_cameras > 0 {
+                    let n = rig.dropped_cameras;
+                    dropped += &format!("; {n} cluster{} without frames left out", plural(n));
+                }
                 println!(
                     "discovered rig: {} cameras over {} windows, in {}{agreement}{dropped}",
                     rig.cameras.len(),

@@ -61,6 +61,11 @@ pub struct DiscoveryConfig {
     /// Smallest rig scale, in the observations' unit: keeps the centre term
     /// from blowing noise up when every camera sits at the reference (mono).
     pub min_rig_scale: f64,
+    /// Run level: a camera found in fewer than this share of the windows is
+    /// taken for a split of another (a physical camera is in nearly every
+    /// window) and its frames go to the nearest camera found in more. 0 keeps
+    /// every camera.
+    pub min_window_share: f64,
 }
 
 impl Default for DiscoveryConfig {
@@ -76,6 +81,7 @@ impl Default for DiscoveryConfig {
             // In model units (mean scene depth = 1): 5% of the depth, 0.5 m in a
             // street 10 m deep; a stereo pair of 0.5 m still separates (distance 2).
             min_rig_scale: 0.05,
+            min_window_share: 0.25,
         }
     }
 }
@@ -139,10 +145,16 @@ impl DiscoveryConfig {
             ("threshold", self.threshold),
             ("min_rig_scale", self.min_rig_scale),
         ];
-        match fields.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
-            Some((name, value)) => Err(format!("{name} must be a positive number, not {value}")),
-            None => Ok(()),
+        if let Some((name, value)) = fields.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(format!("{name} must be a positive number, not {value}"));
         }
+        if !(0.0..=1.0).contains(&self.min_window_share) {
+            return Err(format!(
+                "min_window_share must be in [0, 1], not {}",
+                self.min_window_share
+            ));
+        }
+        Ok(())
     }
 }
 

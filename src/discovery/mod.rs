@@ -16,7 +16,7 @@
 
 pub mod cluster;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 
 use nalgebra::{Isometry3, Translation3};
 use serde::Serialize;
@@ -141,6 +141,9 @@ pub struct DiscoveredRig {
     /// Clusters left out because no frame was assigned to them (every frame
     /// they held was first seen, and assigned, in another cluster).
     pub dropped_cameras: usize,
+    /// Clusters found in fewer than `clustering.min_window_share` of the
+    /// windows, whose frames went to the nearest camera found in more.
+    pub absorbed_cameras: usize,
     pub frames: Vec<FrameAssignment>,
     /// The clustering that found these cameras (so an audit can rerun it).
     pub clustering: DiscoveryConfig,
@@ -155,6 +158,8 @@ struct RunCluster {
     prototype: Option<RigObservation>,
     /// Frames per log camera.
     channels: BTreeMap<usize, usize>,
+    /// Ordinals of the windows that had a member here.
+    windows: BTreeSet<usize>,
 }
 
 impl RunCluster {
@@ -246,6 +251,7 @@ impl RigDiscovery {
                 });
             }
             cluster.add(member, Some(scale).filter(|_| cameras.metric), &channels);
+            cluster.windows.insert(self.windows);
             run_of_label.push(target);
         }
         let mut labelled = vec![None; cameras.frames.len()];
@@ -276,25 +282,60 @@ impl RigDiscovery {
         for (&k, &label) in live.iter().zip(&merged.labels) {
             merged_of_run.insert(k, label);
         }
-        // A merged cluster can end up with no frame: each of its frames was first seen, and
-        // assigned, in an earlier window where it fell into another cluster. Such a camera
-        // has nothing to show, so it is left out and the others keep their order; camera 0
-        // (the rig origin) stays whatever it holds.
-        let mut assigned = vec![0usize; merged.cameras.len()];
-        for &(_, run) in self.frames.values() {
-            if let Some(&m) = run.and_then(|r| merged_of_run.get(&r)) {
-                if let Some(n) = assigned.get_mut(m) {
-                    *n += 1;
-                }
+        // A physical camera is in nearly every window; one found in fewer than
+        // `min_window_share` of them is a split of another (frames the model placed
+        // off their camera), so its frames go to the nearest camera found in more.
+        // Camera 0 (the rig origin, the reference) always stays.
+        let count = merged.cameras.len();
+        let mut seen: Vec<BTreeSet<usize>> = vec![BTreeSet::new(); count];
+        for (&k, &m) in &merged_of_run {
+            if let Some(windows) = seen.get_mut(m) {
+                windows.extend(self.clusters[k].windows.iter().copied());
             }
         }
-        let kept: Vec<usize> = (0..merged.cameras.len())
-            .filter(|&m| m == 0 || assigned[m] > 0)
+        let needed = self.config.min_window_share * self.windows as f64;
+        let supported: Vec<bool> = (0..count)
+            .map(|m| m == 0 || seen[m].len() as f64 >= needed)
             .collect();
-        let dropped_cameras = merged.cameras.len() - kept.len();
+        let as_observation = |m: usize| {
+            RigObservation::frame(
+                merged.cameras[m].rig_from_cam,
+                merged.cameras[m].focal_per_width,
+            )
+        };
+        let home: Vec<usize> = (0..count)
+            .map(|m| {
+                if supported[m] {
+                    return m;
+                }
+                (0..count)
+                    .filter(|&s| supported[s])
+                    .min_by(|&a, &b| {
+                        let d = |s: usize| {
+                            distance(&as_observation(m), &as_observation(s), 1.0, &self.config)
+                        };
+                        d(a).total_cmp(&d(b))
+                    })
+                    .unwrap_or(m)
+            })
+            .collect();
+        let absorbed_cameras = (0..count).filter(|&m| home[m] != m).count();
+        // A camera can also end up with no frame: each of its frames was first seen, and
+        // assigned, in an earlier window where it fell into another cluster. Such a camera
+        // has nothing to show, so it is left out and the others keep their order.
+        let mut assigned = vec![0usize; count];
+        for &(_, run) in self.frames.values() {
+            if let Some(&m) = run.and_then(|r| merged_of_run.get(&r)) {
+                assigned[home[m]] += 1;
+            }
+        }
+        let kept: Vec<usize> = (0..count)
+            .filter(|&m| home[m] == m && (m == 0 || assigned[m] > 0))
+            .collect();
+        let dropped_cameras = count - absorbed_cameras - kept.len();
         let final_of_run: BTreeMap<usize, usize> = merged_of_run
             .iter()
-            .filter_map(|(&k, m)| kept.binary_search(m).ok().map(|id| (k, id)))
+            .filter_map(|(&k, &m)| kept.binary_search(&home[m]).ok().map(|id| (k, id)))
             .collect();
         let mut cameras = Vec::with_capacity(kept.len());
         for (id, &m) in kept.iter().enumerate() {
@@ -317,8 +358,13 @@ impl RigDiscovery {
                 })
                 .collect();
             let summary = cluster::summarize(&in_units.iter().collect::<Vec<_>>());
+            // Frames come from its own runs and from those of the cameras it absorbed.
             let mut channels: BTreeMap<usize, usize> = BTreeMap::new();
-            for run in &runs {
+            for run in live
+                .iter()
+                .filter(|k| merged_of_run.get(k).map(|&o| home[o]) == Some(m))
+                .map(|&k| &self.clusters[k])
+            {
                 for (&c, &n) in &run.channels {
                     *channels.entry(c).or_default() += n;
                 }
@@ -392,6 +438,7 @@ impl RigDiscovery {
             windows: self.windows,
             channel_agreement_percent,
             dropped_cameras,
+            absorbed_cameras,
             frames,
             clustering: self.config,
         }

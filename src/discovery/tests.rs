@@ -330,6 +330,7 @@ fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
         .collect();
     let found = discovery.finish(&names);
     assert_eq!(found.dropped_cameras, 1);
+    assert_eq!(found.absorbed_cameras, 0);
     assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
     for (id, camera) in found.cameras.iter().enumerate() {
         assert_eq!(camera.id, id);
@@ -357,6 +358,94 @@ fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
             .to_degrees()
             < 0.5
     );
+}
+
+/// Discovery over `windows` windows of two timesteps each (no overlap) of `rig`, with
+/// camera 2 turned by 25 degrees (away from camera 0) in window `split_window`.
+fn run_with_a_split(
+    rig: &[(Isometry3<f64>, f64)],
+    windows: usize,
+    split_window: usize,
+    config: DiscoveryConfig,
+) -> super::DiscoveredRig {
+    let axis = rig[2].0.rotation * Vector3::z();
+    let turn = UnitQuaternion::from_axis_angle(
+        &Vector3::y_axis(),
+        axis.x.atan2(axis.z).signum() * 25f64.to_radians(),
+    );
+    let mut split = rig[2].0;
+    split.rotation *= turn;
+    let mut discovery = super::RigDiscovery::new(config);
+    for window in 0..windows {
+        let mut frames = Vec::new();
+        for timestep in 2 * window..2 * window + 2 {
+            for (camera, (rig_from_cam, focal)) in rig.iter().enumerate() {
+                let pose = if window == split_window && camera == 2 {
+                    split
+                } else {
+                    *rig_from_cam
+                };
+                frames.push(decoded(camera, timestep, Some(pose), *focal));
+            }
+        }
+        discovery.add(&crate::pipeline::WindowCameras {
+            window,
+            frames,
+            metres_per_unit: None,
+            metric: false,
+            failures: Vec::new(),
+            assumed_intrinsics: 0,
+        });
+    }
+    let names: Vec<String> = ["front", "front_left", "front_right"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    discovery.finish(&names)
+}
+
+#[test]
+fn run_discovery_gives_a_camera_seen_in_few_windows_to_the_nearest_camera() {
+    let rig = rig_of(RigPreset::Front3);
+    // Seen in 1 of 8 windows, under the default quarter: its frames join camera 2's.
+    let found = run_with_a_split(&rig, 8, 3, DiscoveryConfig::default());
+    assert_eq!(found.absorbed_cameras, 1);
+    assert_eq!(found.dropped_cameras, 0);
+    assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
+    assert_eq!(found.frames.len(), 48);
+    assert_eq!(found.channel_agreement_percent, Some(100.0));
+    let front_right = found
+        .cameras
+        .iter()
+        .find(|c| c.log_camera.as_deref() == Some("front_right"))
+        .expect("front_right found");
+    assert_eq!(front_right.frames, 16);
+    // Its pose comes from its own windows, not from the split.
+    let truth = rig[2].0.rotation;
+    assert!(
+        front_right
+            .rig_from_cam()
+            .rotation
+            .angle_to(&truth)
+            .to_degrees()
+            < 0.5
+    );
+    // With the share at 0 every cluster stays a camera.
+    let every = DiscoveryConfig {
+        min_window_share: 0.0,
+        ..DiscoveryConfig::default()
+    };
+    let found = run_with_a_split(&rig, 8, 3, every);
+    assert_eq!(found.absorbed_cameras, 0);
+    assert_eq!(found.cameras.len(), 4, "{:?}", found.cameras);
+    // Seen in 1 of 4 windows, exactly a quarter: it stays; a share of a half absorbs it.
+    let found = run_with_a_split(&rig, 4, 3, DiscoveryConfig::default());
+    assert_eq!(found.cameras.len(), 4, "{:?}", found.cameras);
+    let half = DiscoveryConfig {
+        min_window_share: 0.5,
+        ..DiscoveryConfig::default()
+    };
+    assert_eq!(run_with_a_split(&rig, 4, 3, half).cameras.len(), 3);
 }
 
 #[test]
@@ -398,6 +487,10 @@ fn model_dir_discovery_config_reads_defaults_overrides_and_refuses_bad_files() {
         (
             r#"{"threshold": 0.0}"#,
             "threshold must be a positive number",
+        ),
+        (
+            r#"{"min_window_share": 1.5}"#,
+            "min_window_share must be in [0, 1]",
         ),
         (
             r#"{"rotation_tolerance_deg": -10.0}"#,

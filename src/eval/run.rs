@@ -1027,11 +1027,12 @@ impl fmt::Display for EvalReport {
         let c = &self.discovery_config;
         writeln!(
             f,
-            "clustering: merge below {} x (rotation {} deg, centre {} of the rig scale, focal {}%)",
+            "clustering: merge below {} x (rotation {} deg, centre {} of the rig scale, focal {}%); run: cameras in under {}% of the windows join the nearest",
             c.threshold,
             c.rotation_tolerance_deg,
             c.centre_tolerance,
-            c.focal_tolerance * 100.0
+            c.focal_tolerance * 100.0,
+            c.min_window_share * 100.0
         )?;
         writeln!(
             f,

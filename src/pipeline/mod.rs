@@ -425,6 +425,10 @@ pub fn process_with_sink(
                     "dropped_cameras".to_string(),
                     rig.dropped_cameras.to_string(),
                 ),
+                (
+                    "absorbed_cameras".to_string(),
+                    rig.absorbed_cameras.to_string(),
+                ),
             ]),
         ));
     }
