@@ -6,6 +6,7 @@
 
 use std::path::{Path, PathBuf};
 
+use prost::Message;
 use rig3r::discovery::DiscoveryConfig;
 use rig3r::eval::run::{evaluate, held_out_set, EvalOptions, LogRole, PredictorChoice};
 use rig3r::log::LogReader;
@@ -208,6 +209,44 @@ fn process_without_metadata_writes_the_discovered_rig() {
     assert_eq!(assigned.as_array().unwrap().len() as u64, frames);
     let clustering: DiscoveryConfig = serde_json::from_str(&record.metadata["clustering"]).unwrap();
     assert_eq!(clustering, DiscoveryConfig::default());
+    assert_eq!(record.metadata["dropped_cameras"], "0");
+    assert_eq!(record.metadata["absorbed_cameras"], "0");
+
+    // And as transforms a viewer draws: one message at the first rig pose, a frame per
+    // discovered camera under the rig, at its discovered pose.
+    let mut messages = Vec::new();
+    let mut first_rig_pose = None;
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        match message.channel.topic.as_str() {
+            "/rig3r/discovered_rig" => messages.push(message),
+            "/rig3r/tf" => {
+                let list = foxglove::messages::FrameTransforms::decode(&message.data[..]).unwrap();
+                if list
+                    .transforms
+                    .iter()
+                    .any(|t| t.child_frame_id == "rig3r_rig")
+                {
+                    let t = message.log_time;
+                    first_rig_pose = Some(first_rig_pose.map_or(t, |first: u64| first.min(t)));
+                }
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(messages.len(), 1);
+    assert_eq!(Some(messages[0].log_time), first_rig_pose);
+    let list = foxglove::messages::FrameTransforms::decode(&messages[0].data[..]).unwrap();
+    assert_eq!(list.transforms.len(), rig.cameras.len());
+    for (t, camera) in list.transforms.iter().zip(&rig.cameras) {
+        assert_eq!(t.parent_frame_id, "rig3r_rig");
+        assert_eq!(t.child_frame_id, format!("rig3r-discovered-{}", camera.id));
+        let p = t.translation.as_ref().unwrap();
+        let expected = camera.rig_from_cam().translation.vector;
+        assert!(
+            (p.x - expected.x).abs() + (p.y - expected.y).abs() + (p.z - expected.z).abs() < 1e-9
+        );
+    }
 
     // With the rig given to the model there is nothing to discover.
     let with_rig = process(

@@ -110,6 +110,10 @@ fn write_output(dir: &Path) -> PathBuf {
                 .expect("frame");
         }
     }
+    let left_out = writer
+        .write_discovered_rig(&[(0, Isometry3::identity()), (1, iso(0.0, -0.5, 0.0))])
+        .expect("discovered rig");
+    assert!(left_out.is_empty());
     let run: BTreeMap<String, String> = [("model".to_string(), "test".to_string())].into();
     writer
         .finish(&[("rig3r.run".to_string(), run)])
@@ -250,6 +254,22 @@ fn rerun_reads_rig3r_channels() {
             ("rig3r_left", "rig3r_world"),
             ("rig3r_right", "rig3r_rig"),
         ])
+    );
+
+    // Rig discovery's cameras hang under the rig, once, at the first rig pose.
+    assert_eq!(
+        strings(&loaded, "/rig3r/discovered_rig", "Transform3D:parent_frame"),
+        ["rig3r_rig", "rig3r_rig"]
+    );
+    assert_eq!(
+        strings(&loaded, "/rig3r/discovered_rig", "Transform3D:child_frame"),
+        ["rig3r-discovered-0", "rig3r-discovered-1"]
+    );
+    let translations = rows(&loaded, "/rig3r/discovered_rig", "Transform3D:translation");
+    assert_eq!(
+        translations[1][0][1].as_f64(),
+        Some(-0.5),
+        "{translations:?}"
     );
 
     // The trajectory grows by a pose per rig pose.

@@ -11,6 +11,11 @@
 //! | `/rig3r/trajectory` | foxglove.PosesInFrame | `rig3r_world` | InstancePoses3D |
 //! | `/rig3r/<cam>/points` | foxglove.PointCloud | `rig3r_<cam>` | Points3D with colours |
 //! | `/rig3r/<cam>/calibration` | foxglove.CameraCalibration | `rig3r_<cam>` | Pinhole |
+//! | `/rig3r/discovered_rig` | foxglove.FrameTransforms | `rig3r_rig` → `rig3r-discovered-<id>` | Transform3D |
+//!
+//! `/rig3r/discovered_rig` exists only when rig discovery ran: one message at
+//! the first rig pose, the discovered cameras in metres when the run is
+//! metric, else in rig units (the scale of the rig, not of the trajectory).
 //!
 //! The point cloud and the calibration of a camera share its frame_id, since
 //! Rerun ties a calibration to data only through an identical frame_id.
@@ -57,6 +62,8 @@ pub const RIG_FRAME: &str = "rig3r_rig";
 /// Topic prefix of every channel we add.
 pub const TOPIC_PREFIX: &str = "/rig3r/";
 pub const TF_TOPIC: &str = "/rig3r/tf";
+/// Rig discovery's cameras (`--metadata none`), one FrameTransforms message.
+pub const DISCOVERED_RIG_TOPIC: &str = "/rig3r/discovered_rig";
 pub const TRAJECTORY_TOPIC: &str = "/rig3r/trajectory";
 /// Most poses in one trajectory message; longer trajectories are thinned so
 /// that both memory and the output size stay bounded on long logs.
@@ -181,6 +188,9 @@ pub struct OutputWriter {
     point_filter: ConfidenceFilter,
     stats: OutputStats,
     warnings: Vec<String>,
+    /// Log time of the first rig pose: where the discovered rig is written.
+    first_rig_pose_ns: Option<u64>,
+    discovered_rig_written: bool,
 }
 
 /// Camera names become topic and frame names: keep them to safe characters.
@@ -205,6 +215,12 @@ pub fn sanitize_name(name: &str) -> String {
 /// Frame id of a camera in the output, e.g. "rig3r_front".
 pub fn camera_frame(name: &str) -> String {
     format!("rig3r_{}", sanitize_name(name))
+}
+
+/// Frame id of rig discovery's camera `id`, e.g. "rig3r-discovered-2" (a hyphen
+/// after "rig3r", so that no camera name gives the same frame).
+pub fn discovered_frame(id: usize) -> String {
+    format!("rig3r-discovered-{id}")
 }
 
 impl OutputWriter {
@@ -292,6 +308,8 @@ impl OutputWriter {
                 ..Default::default()
             },
             warnings,
+            first_rig_pose_ns: None,
+            discovered_rig_written: false,
         })
     }
 
@@ -334,6 +352,7 @@ impl OutputWriter {
             )
             .map_err(|e| self.mcap_error(e))?;
         self.stats.rig_poses += 1;
+        self.first_rig_pose_ns.get_or_insert(pose.timestamp_ns);
         if self.trajectory.push(*pose) {
             self.write_trajectory()?;
         }
@@ -414,6 +433,50 @@ impl OutputWriter {
         Ok(())
     }
 
+    /// Write rig discovery's cameras, `(id, rig_from_cam)`, as `rig3r_rig` →
+    /// `rig3r-discovered-<id>` transforms in one message on
+    /// [`DISCOVERED_RIG_TOPIC`] at the first rig pose's time, so a viewer
+    /// shows them on the rig from the start. Returns the ids left out for a
+    /// non-finite pose. Without any rig pose there is no rig to hang them on
+    /// and nothing is written.
+    pub fn write_discovered_rig(
+        &mut self,
+        cameras: &[(usize, Isometry3<f64>)],
+    ) -> Result<Vec<usize>, OutputError> {
+        let Some(t) = self.first_rig_pose_ns else {
+            return Ok(Vec::new());
+        };
+        let (finite, left_out): (Vec<_>, Vec<_>) = cameras
+            .iter()
+            .partition(|(_, rig_from_cam)| encode::is_finite(rig_from_cam));
+        let left_out: Vec<usize> = left_out.into_iter().map(|(id, _)| id).collect();
+        if finite.is_empty() {
+            return Ok(left_out);
+        }
+        let frames: Vec<(String, Isometry3<f64>)> = finite
+            .into_iter()
+            .map(|(id, rig_from_cam)| (discovered_frame(id), rig_from_cam))
+            .collect();
+        let records: Vec<TransformRecord> = frames
+            .iter()
+            .map(|(child, rig_from_cam)| TransformRecord {
+                stamp_ns: t,
+                parent: RIG_FRAME,
+                child,
+                parent_from_child: *rig_from_cam,
+            })
+            .collect();
+        let channel = self
+            .writer
+            .channel(DISCOVERED_RIG_TOPIC, MessageType::Transforms)
+            .map_err(|e| self.mcap_error(e))?;
+        self.writer
+            .transforms(channel, t, &records)
+            .map_err(|e| self.mcap_error(e))?;
+        self.discovered_rig_written = true;
+        Ok(left_out)
+    }
+
     /// Write the last trajectory if not yet written, a `rig3r.output` metadata
     /// record (frames, topics, threshold, counts), the caller's metadata
     /// records, the summary, then rename the file into place.
@@ -463,6 +526,9 @@ impl OutputWriter {
         put("world_frame".into(), WORLD_FRAME.into());
         put("rig_frame".into(), RIG_FRAME.into());
         put("tf_topic".into(), TF_TOPIC.into());
+        if self.discovered_rig_written {
+            put("discovered_rig_topic".into(), DISCOVERED_RIG_TOPIC.into());
+        }
         put("trajectory_topic".into(), TRAJECTORY_TOPIC.into());
         put(
             "point_confidence_filter".into(),

@@ -432,6 +432,19 @@ pub fn process_with_sink(
             ]),
         ));
     }
+    if let Some(rig) = &report.discovered_rig {
+        let cameras: Vec<(usize, Isometry3<f64>)> = rig
+            .cameras
+            .iter()
+            .map(|c| (c.id, c.rig_from_cam()))
+            .collect();
+        for id in writer.write_discovered_rig(&cameras)? {
+            report.warnings.push(format!(
+                "discovered camera {id}: non-finite rig pose, left out of {}",
+                crate::out::DISCOVERED_RIG_TOPIC
+            ));
+        }
+    }
     writer.finish(&records)?;
     let write_finish = clock.elapsed().as_secs_f64();
     report.times.write_s += write_finish;
