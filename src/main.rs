@@ -89,7 +89,7 @@ enum Command {
         log: PathBuf,
         #[arg(short, long)]
         output: PathBuf,
-        /// Model directory (config.json + model.safetensors; optional discovery.json: the clustering of rig discovery tuned for that model); default: the shipped model.
+        /// Model directory (config.json + model.safetensors; optional discovery.json: the clustering of rig discovery tuned for that model); default: the shipped models/metadata-free when the model gets no metadata (--metadata none, or a log without calibration), else models/default.
         #[arg(long)]
         model: Option<PathBuf>,
         /// Use a randomly initialized `small` model (plumbing checks only: its poses mean nothing).
@@ -255,6 +255,36 @@ enum BenchCommand {
     },
 }
 
+/// The shipped model `process` runs without `--model`: the metadata-free one
+/// when the model gets no metadata (`--metadata none`, or a log without the
+/// calibration the default needs), since without metadata it is much better
+/// (models/metadata-free/README.md); else the default.
+fn shipped_model_for(
+    log: &std::path::Path,
+    metadata: Option<rig3r::rig::MetadataSelection>,
+) -> anyhow::Result<PathBuf> {
+    use rig3r::rig::MetadataSelection;
+    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models");
+    let without_metadata = match metadata {
+        Some(selection) => selection == MetadataSelection::NONE,
+        None => {
+            let info = LogReader::open(log)?.info;
+            let reference = rig3r::rig::reference_camera(&info.cameras);
+            MetadataSelection::default_for(&info.cameras, reference).0 == MetadataSelection::NONE
+        }
+    };
+    let metadata_free = models.join("metadata-free");
+    if without_metadata && metadata_free.join(rig3r::model::CONFIG_FILE).exists() {
+        tracing::info!(
+            "no metadata for the model: running {} (pass --model {} for the default)",
+            metadata_free.display(),
+            models.join("default").display()
+        );
+        return Ok(metadata_free);
+    }
+    Ok(models.join("default"))
+}
+
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -403,9 +433,10 @@ fn run(cli: Cli) -> Result<()> {
                     name: "small preset, random weights (seed 0)".into(),
                 })
             } else {
-                let dir = model.unwrap_or_else(|| {
-                    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default")
-                });
+                let dir = match model {
+                    Some(dir) => dir,
+                    None => shipped_model_for(&log, metadata)?,
+                };
                 if !dir.join(rig3r::model::CONFIG_FILE).exists() {
                     bail!(
                         "no model at {}: the trained default model is not shipped yet; pass --model DIR, or --random-weights to check the plumbing",

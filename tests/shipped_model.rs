@@ -129,3 +129,58 @@ fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
     );
     assert_eq!(output.metadata["point_confidence_filter"], "50%");
 }
+
+#[test]
+fn process_without_model_runs_the_metadata_free_model_when_the_model_gets_no_metadata() {
+    let dir = tempfile::tempdir().unwrap();
+    let calibrated = dir.path().join("calibrated.mcap");
+    let bare = dir.path().join("bare.mcap");
+    let config = rig3r::synth::SynthConfig {
+        rig: rig3r::synth::RigPreset::Stereo,
+        duration_s: 1.0,
+        lidar_hz: 0.0,
+        ..Default::default()
+    };
+    synthesize(&config, &calibrated, |_, _| {}).unwrap();
+    let without_calibration = rig3r::synth::SynthConfig {
+        calibration: false,
+        extrinsics: false,
+        ..config
+    };
+    synthesize(&without_calibration, &bare, |_, _| {}).unwrap();
+    let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
+    // (log, extra arguments, the model that must run, the metadata it gets)
+    let cases: [(&Path, &[&str], &str, &str); 3] = [
+        (&calibrated, &[], "default", "all"),
+        (
+            &calibrated,
+            &["--metadata", "none"],
+            "metadata-free",
+            "none",
+        ),
+        (&bare, &[], "metadata-free", "none"),
+    ];
+    for (index, (log, extra, expected_model, expected_metadata)) in cases.into_iter().enumerate() {
+        let report_path = dir.path().join(format!("report-{index}.json"));
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+            .arg("process")
+            .arg(log)
+            .arg("-o")
+            .arg(dir.path().join(format!("out-{index}.mcap")))
+            .args(extra)
+            .arg("--report")
+            .arg(&report_path)
+            .output()
+            .expect("run rig3r process");
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&report_path).expect("report")).expect("json");
+        let expected = models.join(expected_model).display().to_string();
+        assert_eq!(report["model"], expected.as_str(), "case {index}");
+        assert_eq!(report["metadata"], expected_metadata, "case {index}");
+    }
+}
