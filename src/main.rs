@@ -255,6 +255,50 @@ enum BenchCommand {
     },
 }
 
+/// Per camera, how far the calibration estimated from the rig raymaps is from
+/// the log's (a fleet audit at a glance; the full record is in the report and
+/// the `rig3r.rig_calibration` record). Nothing when the log has no
+/// calibration to audit against.
+fn print_calibration_audit(calibration: &rig3r::pipeline::RigCalibration) {
+    // The reference camera alone is audited against the identity: nothing to show.
+    let audited = |c: &&rig3r::pipeline::calibration::RigCameraEstimate| {
+        c.audit.is_some() && c.name != calibration.reference_camera
+    };
+    if !calibration.cameras.iter().any(|c| audited(&c)) {
+        return;
+    }
+    let unit = if calibration.metric { "m" } else { "units" };
+    println!(
+        "rig calibration from the images against the log's (rig = {}):",
+        calibration.reference_camera
+    );
+    println!(
+        "  {:<16} {:>6} {:>12} {:>14} {:>8} {:>8}",
+        "camera", "samples", "rotation", "translation", "fx", "fy"
+    );
+    let percent = |p: Option<f64>| p.map_or_else(|| "-".to_string(), |p| format!("{p:+.1}%"));
+    for camera in &calibration.cameras {
+        let Some(audit) = &camera.audit else {
+            let why = if camera.translation.is_none() {
+                "no estimate"
+            } else {
+                "the log has no calibration for it"
+            };
+            println!("  {:<16} {:>6} ({why})", camera.name, camera.frames);
+            continue;
+        };
+        println!(
+            "  {:<16} {:>6} {:>8.2} deg {:>10.3} {unit:<3} {:>8} {:>8}",
+            camera.name,
+            camera.frames,
+            audit.rotation_error_deg,
+            audit.translation_error,
+            percent(audit.fx_error_percent),
+            percent(audit.fy_error_percent)
+        );
+    }
+}
+
 /// The shipped model `process` runs without `--model`: the metadata-free one
 /// when the model gets no metadata (`--metadata none`, or a log without the
 /// calibration the default needs), since without metadata it is much better
@@ -524,13 +568,15 @@ fn run(cli: Cli) -> Result<()> {
                     let n = rig.dropped_cameras;
                     dropped += &format!("; {n} cluster{} without frames left out", plural(n));
                 }
+                let (cameras, windows) = (rig.cameras.len(), rig.windows);
                 println!(
-                    "discovered rig: {} cameras over {} windows, in {}{agreement}{dropped}",
-                    rig.cameras.len(),
-                    rig.windows,
+                    "discovered rig: {cameras} camera{} over {windows} window{}, in {}{agreement}{dropped}",
+                    plural(cameras),
+                    plural(windows),
                     rig.units
                 );
             }
+            print_calibration_audit(&run.rig_calibration);
             for (stage, seconds, share) in run.times.shares() {
                 println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
             }

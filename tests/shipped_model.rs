@@ -182,5 +182,23 @@ fn process_without_model_runs_the_metadata_free_model_when_the_model_gets_no_met
         let expected = models.join(expected_model).display().to_string();
         assert_eq!(report["model"], expected.as_str(), "case {index}");
         assert_eq!(report["metadata"], expected_metadata, "case {index}");
+        // The calibration audit is printed per camera where the log has a calibration.
+        let stdout = String::from_utf8_lossy(&output.stdout);
+        let audited = stdout.contains("rig calibration from the images against the log's");
+        assert_eq!(
+            audited,
+            log == calibrated.as_path(),
+            "case {index}: {stdout}"
+        );
+        if audited {
+            for name in ["front_left", "front_right"] {
+                assert!(
+                    stdout
+                        .lines()
+                        .any(|l| l.trim_start().starts_with(name) && l.contains("deg")),
+                    "case {index}: no audit row for {name}: {stdout}"
+                );
+            }
+        }
     }
 }
