@@ -261,10 +261,11 @@ enum BenchCommand {
 /// calibration to audit against.
 fn print_calibration_audit(calibration: &rig3r::pipeline::RigCalibration) {
     // The reference camera alone is audited against the identity: nothing to show.
-    let audited = |c: &&rig3r::pipeline::calibration::RigCameraEstimate| {
-        c.audit.is_some() && c.name != calibration.reference_camera
-    };
-    if !calibration.cameras.iter().any(|c| audited(&c)) {
+    if !calibration
+        .cameras
+        .iter()
+        .any(|c| c.audit.is_some() && c.name != calibration.reference_camera)
+    {
         return;
     }
     let unit = if calibration.metric { "m" } else { "units" };
@@ -273,7 +274,7 @@ fn print_calibration_audit(calibration: &rig3r::pipeline::RigCalibration) {
         calibration.reference_camera
     );
     println!(
-        "  {:<16} {:>6} {:>12} {:>14} {:>8} {:>8}",
+        "  {:<16} {:>7} {:>12} {:>16} {:>8} {:>8}",
         "camera", "samples", "rotation", "translation", "fx", "fy"
     );
     let percent = |p: Option<f64>| p.map_or_else(|| "-".to_string(), |p| format!("{p:+.1}%"));
@@ -284,11 +285,11 @@ fn print_calibration_audit(calibration: &rig3r::pipeline::RigCalibration) {
             } else {
                 "the log has no calibration for it"
             };
-            println!("  {:<16} {:>6} ({why})", camera.name, camera.frames);
+            println!("  {:<16} {:>7} ({why})", camera.name, camera.frames);
             continue;
         };
         println!(
-            "  {:<16} {:>6} {:>8.2} deg {:>10.3} {unit:<3} {:>8} {:>8}",
+            "  {:<16} {:>7} {:>8.2} deg {:>10.3} {unit:<5} {:>8} {:>8}",
             camera.name,
             camera.frames,
             audit.rotation_error_deg,
@@ -483,7 +484,7 @@ fn run(cli: Cli) -> Result<()> {
                 };
                 if !dir.join(rig3r::model::CONFIG_FILE).exists() {
                     bail!(
-                        "no model at {}: the trained default model is not shipped yet; pass --model DIR, or --random-weights to check the plumbing",
+                        "no model at {} (a model directory holds config.json and model.safetensors): pass --model DIR, or --random-weights to check the plumbing",
                         dir.display()
                     );
                 }
