@@ -235,22 +235,10 @@ fn run_discovery_joins_windows_of_different_scale() {
                 frames.push(decoded(camera, timestep, usable.then_some(noisy), *focal));
             }
         }
-        let cameras = crate::pipeline::WindowCameras {
-            window,
-            frames,
-            metres_per_unit: None,
-            metric: false,
-            failures: Vec::new(),
-            assumed_intrinsics: 0,
-        };
-        let clustering = discovery.add(&cameras).clustering;
+        let clustering = discovery.add(&unscaled_window(window, frames)).clustering;
         assert_eq!(clustering.cameras.len(), 3, "window {window}");
     }
-    let names: Vec<String> = ["front", "front_left", "front_right"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let found = discovery.finish(&names);
+    let found = discovery.finish(&front3_names());
     assert!(!found.metric);
     assert_eq!(found.windows, 3);
     assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
@@ -289,6 +277,49 @@ fn run_discovery_joins_windows_of_different_scale() {
     }
 }
 
+/// Channel names of the Front3 preset, in camera order.
+fn front3_names() -> Vec<String> {
+    ["front", "front_left", "front_right"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect()
+}
+
+/// An unscaled window of decoded frames, as discovery reads it.
+fn unscaled_window(
+    window: usize,
+    frames: Vec<crate::pipeline::DecodedFrame>,
+) -> crate::pipeline::WindowCameras {
+    crate::pipeline::WindowCameras {
+        window,
+        frames,
+        metres_per_unit: None,
+        metric: false,
+        failures: Vec::new(),
+        assumed_intrinsics: 0,
+    }
+}
+
+/// The discovered camera whose frames came mostly from channel `name`, and its rotation
+/// error (deg) against `truth`.
+fn camera_from<'a>(
+    found: &'a super::DiscoveredRig,
+    name: &str,
+    truth: &Isometry3<f64>,
+) -> (&'a super::DiscoveredCamera, f64) {
+    let camera = found
+        .cameras
+        .iter()
+        .find(|c| c.log_camera.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("{name} not found: {:?}", found.cameras));
+    let error = camera
+        .rig_from_cam()
+        .rotation
+        .angle_to(&truth.rotation)
+        .to_degrees();
+    (camera, error)
+}
+
 #[test]
 fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
     // Window 1 sees the same frames as window 0, but puts camera 2 somewhere else: that
@@ -314,21 +345,10 @@ fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
                 frames.push(decoded(camera, timestep, Some(pose), *focal));
             }
         }
-        let cameras = crate::pipeline::WindowCameras {
-            window,
-            frames,
-            metres_per_unit: None,
-            metric: false,
-            failures: Vec::new(),
-            assumed_intrinsics: 0,
-        };
+        let cameras = unscaled_window(window, frames);
         assert_eq!(discovery.add(&cameras).clustering.cameras.len(), 3);
     }
-    let names: Vec<String> = ["front", "front_left", "front_right"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    let found = discovery.finish(&names);
+    let found = discovery.finish(&front3_names());
     assert_eq!(found.dropped_cameras, 1);
     assert_eq!(found.absorbed_cameras, 0);
     assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
@@ -343,21 +363,9 @@ fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
         .all(|f| f.camera.is_some_and(|c| c < found.cameras.len())));
     assert_eq!(found.channel_agreement_percent, Some(100.0));
     // Nothing of the stray cluster leaks into the cameras that stay.
-    let front_right = found
-        .cameras
-        .iter()
-        .find(|c| c.log_camera.as_deref() == Some("front_right"))
-        .expect("front_right found");
+    let (front_right, error_deg) = camera_from(&found, "front_right", &rig[2].0);
     assert_eq!(front_right.log_camera_share_percent, Some(100.0));
-    let truth = rig[2].0.rotation;
-    assert!(
-        front_right
-            .rig_from_cam()
-            .rotation
-            .angle_to(&truth)
-            .to_degrees()
-            < 0.5
-    );
+    assert!(error_deg < 0.5, "{error_deg} deg");
 }
 
 /// Discovery over `windows` windows of two timesteps each (no overlap) of `rig`, with
@@ -388,20 +396,9 @@ fn run_with_a_split(
                 frames.push(decoded(camera, timestep, Some(pose), *focal));
             }
         }
-        discovery.add(&crate::pipeline::WindowCameras {
-            window,
-            frames,
-            metres_per_unit: None,
-            metric: false,
-            failures: Vec::new(),
-            assumed_intrinsics: 0,
-        });
+        discovery.add(&unscaled_window(window, frames));
     }
-    let names: Vec<String> = ["front", "front_left", "front_right"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
-    discovery.finish(&names)
+    discovery.finish(&front3_names())
 }
 
 #[test]
@@ -414,22 +411,10 @@ fn run_discovery_gives_a_camera_seen_in_few_windows_to_the_nearest_camera() {
     assert_eq!(found.cameras.len(), 3, "{:?}", found.cameras);
     assert_eq!(found.frames.len(), 48);
     assert_eq!(found.channel_agreement_percent, Some(100.0));
-    let front_right = found
-        .cameras
-        .iter()
-        .find(|c| c.log_camera.as_deref() == Some("front_right"))
-        .expect("front_right found");
+    let (front_right, error_deg) = camera_from(&found, "front_right", &rig[2].0);
     assert_eq!(front_right.frames, 16);
     // Its pose comes from its own windows, not from the split.
-    let truth = rig[2].0.rotation;
-    assert!(
-        front_right
-            .rig_from_cam()
-            .rotation
-            .angle_to(&truth)
-            .to_degrees()
-            < 0.5
-    );
+    assert!(error_deg < 0.5, "{error_deg} deg");
     // With the share at 0 every cluster stays a camera.
     let every = DiscoveryConfig {
         min_window_share: 0.0,
