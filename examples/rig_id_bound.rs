@@ -60,7 +60,9 @@ struct Bound {
     /// Model passes per window for the `passes` column (1: no such column).
     passes: usize,
     pass_mode: PassMode,
-    predictor: ModelPredictor,
+    /// A second copy of the model for the extra passes (the pipeline holds the
+    /// first); only with `--passes` above 1.
+    predictor: Option<ModelPredictor>,
     by_cameras: BTreeMap<usize, Vec<Scores>>,
 }
 
@@ -106,6 +108,9 @@ impl Bound {
         let mut sum = distance_matrix(observations, scale, &self.config);
         let mut runs = 1.0;
         let n = window.frames.len();
+        let Some(predictor) = self.predictor.as_mut() else {
+            return Ok(cluster_distances(observations, sum, scale, &self.config));
+        };
         for pass in 1..self.passes {
             let mut permuted = window.clone();
             match self.pass_mode {
@@ -141,7 +146,7 @@ impl Bound {
                     }
                 }
                 PassMode::Flip => {
-                    let width = self.predictor.config().image_width;
+                    let width = predictor.config().image_width;
                     for frame in permuted.frames.iter_mut() {
                         for row in frame.image.chunks_mut(width) {
                             row.reverse();
@@ -152,7 +157,7 @@ impl Bound {
                     }
                 }
             }
-            let predictions = self.predictor.predict(&permuted)?;
+            let predictions = predictor.predict(&permuted)?;
             let cameras = decode_window(&permuted, &predictions, None)?;
             let found: Option<Vec<RigObservation>> = keys
                 .iter()
@@ -291,9 +296,13 @@ fn main() -> anyhow::Result<()> {
         scales: scales.clone(),
         passes,
         pass_mode,
-        predictor: ModelPredictor {
-            model: Rig3r::load_dir(Path::new(&dir), &candle_core::Device::Cpu)?,
-            name: dir.clone(),
+        predictor: if passes > 1 {
+            Some(ModelPredictor {
+                model: Rig3r::load_dir(Path::new(&dir), &candle_core::Device::Cpu)?,
+                name: dir.clone(),
+            })
+        } else {
+            None
         },
         by_cameras: BTreeMap::new(),
     };
