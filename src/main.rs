@@ -138,7 +138,7 @@ enum Command {
     /// Score Rig3R against the ground truth of held-out logs: the paper's pose, pointmap,
     /// metadata-ablation and rig-discovery tables.
     #[command(
-        after_help = "Examples:\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..13; train on seeds >= 1000."
+        after_help = "Examples:\n  rig3r eval --held-out heldout/   # the shipped models, as process runs them\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..13; train on seeds >= 1000."
     )]
     Eval {
         /// Logs with ground truth (ego poses, extrinsics, calibration; lidar for the pointmap table).
@@ -146,7 +146,7 @@ enum Command {
         /// Also evaluate the fixed held-out set in this directory, synthesizing missing logs.
         #[arg(long)]
         held_out: Option<PathBuf>,
-        /// Model directory (config.json + model.safetensors; optional discovery.json: the clustering of rig discovery tuned for that model); default: the shipped model.
+        /// Model directory (config.json + model.safetensors; optional discovery.json: the clustering of rig discovery tuned for that model) for every row; default: the shipped models as `process` picks them (models/metadata-free for the metadata-none rows, Unstr and rig discovery; models/default for the rest).
         #[arg(long)]
         model: Option<PathBuf>,
         /// Use a randomly initialized `small` model (a floor for the tables).
@@ -309,7 +309,6 @@ fn shipped_model_for(
     metadata: Option<rig3r::rig::MetadataSelection>,
 ) -> anyhow::Result<PathBuf> {
     use rig3r::rig::MetadataSelection;
-    let models = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models");
     let without_metadata = match metadata {
         Some(selection) => selection == MetadataSelection::NONE,
         None => {
@@ -318,16 +317,15 @@ fn shipped_model_for(
             MetadataSelection::default_for(&info.cameras, reference).0 == MetadataSelection::NONE
         }
     };
-    let metadata_free = models.join("metadata-free");
-    if without_metadata && metadata_free.join(rig3r::model::CONFIG_FILE).exists() {
+    let dir = rig3r::model::shipped_model_dir(without_metadata);
+    if dir != rig3r::model::default_model_dir() {
         tracing::info!(
             "no metadata for the model: running {} (pass --model {} for the default)",
-            metadata_free.display(),
-            models.join("default").display()
+            dir.display(),
+            rig3r::model::default_model_dir().display()
         );
-        return Ok(metadata_free);
     }
-    Ok(models.join("default"))
+    Ok(dir)
 }
 
 fn main() {

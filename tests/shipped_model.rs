@@ -82,6 +82,50 @@ fn metadata_free_model_reproduces_its_model_card_on_held_out_logs() {
     check_card(&dir);
 }
 
+/// Without `--model`, `eval` scores what `process` runs: the metadata-free
+/// model's numbers in the metadata-none row, the default's in the others.
+#[test]
+fn eval_without_model_scores_each_row_with_the_model_process_picks() {
+    let metadata_free = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/metadata-free");
+    let card = |model: &Path| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(model.join("card-check.json")).unwrap()).unwrap()
+    };
+    let (default_card, free_card) = (card(&model_dir()), card(&metadata_free));
+    assert_eq!(default_card["log"], free_card["log"]);
+    let dir = tempfile::tempdir().unwrap();
+    let log = held_out_log(dir.path(), default_card["log"].as_str().unwrap());
+    let report = evaluate(
+        &EvalOptions::new(vec![log], PredictorChoice::DefaultModel),
+        |_| {},
+    )
+    .unwrap();
+    for (key, model, recorded) in [
+        ("none", &metadata_free, &free_card),
+        ("all", &model_dir(), &default_card),
+        ("all-raw", &model_dir(), &default_card),
+    ] {
+        let row = report.pose_row(key).expect("row");
+        assert_eq!(row.model, model.display().to_string(), "{key}");
+        let measured = row.metrics.as_ref().expect("metrics").maa30;
+        let recorded = recorded["maa30"][key].as_f64().unwrap();
+        assert!(
+            (measured - recorded).abs() < 0.05,
+            "{key}: mAA@30 {measured}, the card of {} records {recorded}",
+            model.display()
+        );
+    }
+    assert!(
+        report.predictor.contains("metadata-free"),
+        "{}",
+        report.predictor
+    );
+    // The discovery rows use the metadata-free model's clustering.
+    assert_eq!(
+        report.discovery_config,
+        rig3r::discovery::DiscoveryConfig::for_model_dir(&metadata_free).unwrap()
+    );
+}
+
 #[test]
 fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
     let model =

@@ -87,7 +87,9 @@ pub enum EvalError {
 /// What stands in for the model.
 #[derive(Debug, Clone)]
 pub enum PredictorChoice {
-    /// The shipped model (`models/default`).
+    /// The shipped models, picked per setting as `process` picks them
+    /// without `--model`: `models/metadata-free` for the metadata-none rows
+    /// (Unstr, rig discovery), `models/default` for the rest.
     DefaultModel,
     ModelDir(PathBuf),
     /// A randomly initialized small model (plumbing only).
@@ -231,6 +233,8 @@ pub struct PoseRow {
     pub method: String,
     /// Metadata given to the model ("-" for the reference rows).
     pub metadata: String,
+    /// The model (or test double) that ran this row ("-" for the reference rows).
+    pub model: String,
     pub metrics: Option<PoseMetrics>,
     pub windows: usize,
     pub logs: usize,
@@ -649,58 +653,109 @@ fn mean(values: &[f64]) -> Option<f64> {
     (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
 }
 
-/// The model, loaded once for all logs; the ground-truth double per log.
+/// A model with its directory's discovery clustering.
+struct LoadedModel {
+    predictor: ModelPredictor,
+    discovery: DiscoveryConfig,
+}
+
+impl LoadedModel {
+    fn load_dir(dir: &Path, device: &candle_core::Device) -> Result<LoadedModel, EvalError> {
+        if !dir.join(crate::model::CONFIG_FILE).exists() {
+            return Err(EvalError::Model(format!(
+                "no model at {}: pass --model DIR, --random-weights or --ground-truth-raymaps",
+                dir.display()
+            )));
+        }
+        let model = Rig3r::load_dir(dir, device)
+            .map_err(|e| EvalError::Model(format!("loading {}: {e}", dir.display())))?;
+        let discovery =
+            DiscoveryConfig::for_model_dir(dir).map_err(|e| EvalError::Model(e.to_string()))?;
+        Ok(LoadedModel {
+            predictor: ModelPredictor {
+                model,
+                name: dir.display().to_string(),
+            },
+            discovery,
+        })
+    }
+}
+
+/// The models, loaded once for all logs; the ground-truth double per log.
 enum Predictors {
-    /// With the model directory's discovery config.
-    Model(Box<ModelPredictor>, DiscoveryConfig),
+    Model {
+        /// Runs every setting but the metadata-none one when `without_metadata` is there.
+        with_metadata: Box<LoadedModel>,
+        /// The shipped metadata-free model, for the metadata-none setting.
+        without_metadata: Option<Box<LoadedModel>>,
+    },
     GroundTruth,
 }
 
 impl Predictors {
     fn load(choice: &PredictorChoice) -> Result<Predictors, EvalError> {
         let device = candle_core::Device::Cpu;
+        let only = |model: LoadedModel| Predictors::Model {
+            with_metadata: Box::new(model),
+            without_metadata: None,
+        };
         Ok(match choice {
             PredictorChoice::GroundTruth => Predictors::GroundTruth,
             PredictorChoice::RandomWeights => {
                 let model = Rig3r::new_random(&ModelConfig::small(), 0, &device)
                     .map_err(|e| EvalError::Model(e.to_string()))?;
-                Predictors::Model(
-                    Box::new(ModelPredictor {
+                only(LoadedModel {
+                    predictor: ModelPredictor {
                         model,
                         name: "small preset, random weights (seed 0)".into(),
-                    }),
-                    DiscoveryConfig::default(),
-                )
+                    },
+                    discovery: DiscoveryConfig::default(),
+                })
             }
-            PredictorChoice::DefaultModel | PredictorChoice::ModelDir(_) => {
-                let dir = match choice {
-                    PredictorChoice::ModelDir(dir) => dir.clone(),
-                    _ => PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models/default"),
-                };
-                if !dir.join(crate::model::CONFIG_FILE).exists() {
-                    return Err(EvalError::Model(format!(
-                        "no model at {}: pass --model DIR, --random-weights or --ground-truth-raymaps",
-                        dir.display()
-                    )));
+            PredictorChoice::ModelDir(dir) => only(LoadedModel::load_dir(dir, &device)?),
+            PredictorChoice::DefaultModel => {
+                let default = crate::model::default_model_dir();
+                let metadata_free = crate::model::shipped_model_dir(true);
+                Predictors::Model {
+                    with_metadata: Box::new(LoadedModel::load_dir(&default, &device)?),
+                    without_metadata: if metadata_free == default {
+                        None
+                    } else {
+                        Some(Box::new(LoadedModel::load_dir(&metadata_free, &device)?))
+                    },
                 }
-                let model = Rig3r::load_dir(&dir, &device)
-                    .map_err(|e| EvalError::Model(format!("loading {}: {e}", dir.display())))?;
-                let discovery = DiscoveryConfig::for_model_dir(&dir)
-                    .map_err(|e| EvalError::Model(e.to_string()))?;
-                Predictors::Model(
-                    Box::new(ModelPredictor {
-                        model,
-                        name: dir.display().to_string(),
-                    }),
-                    discovery,
-                )
             }
         })
     }
 
+    /// The model that runs a setting; None for the ground-truth double.
+    fn for_selection(&mut self, selection: MetadataSelection) -> Option<&mut LoadedModel> {
+        match self {
+            Predictors::Model {
+                with_metadata,
+                without_metadata,
+            } => Some(match without_metadata {
+                Some(model) if selection == MetadataSelection::NONE => model.as_mut(),
+                _ => with_metadata.as_mut(),
+            }),
+            Predictors::GroundTruth => None,
+        }
+    }
+
     fn name(&self) -> String {
         match self {
-            Predictors::Model(m, _) => m.name(),
+            Predictors::Model {
+                with_metadata,
+                without_metadata: None,
+            } => with_metadata.predictor.name(),
+            Predictors::Model {
+                with_metadata,
+                without_metadata: Some(metadata_free),
+            } => format!(
+                "{}; metadata none (Unstr, rig discovery): {}",
+                with_metadata.predictor.name(),
+                metadata_free.predictor.name()
+            ),
             Predictors::GroundTruth => "ground-truth raymaps (test double)".into(),
         }
     }
@@ -726,14 +781,21 @@ pub fn evaluate(
 ) -> Result<EvalReport, EvalError> {
     let started = Instant::now();
     let mut predictors = Predictors::load(&options.predictor)?;
-    // The override, else the model directory's; `process_with_sink` validates it.
-    let discovery_config = match (&options.discovery, &predictors) {
-        (Some(config), _) | (None, Predictors::Model(_, config)) => config.clone(),
-        (None, Predictors::GroundTruth) => DiscoveryConfig::default(),
+    // The override, else the directory's of the model that runs the
+    // metadata-none setting; `process_with_sink` validates it.
+    let discovery_for = |predictors: &mut Predictors, selection| match (
+        &options.discovery,
+        predictors.for_selection(selection),
+    ) {
+        (Some(config), _) => config.clone(),
+        (None, Some(model)) => model.discovery.clone(),
+        (None, None) => DiscoveryConfig::default(),
     };
+    let discovery_config = discovery_for(&mut predictors, MetadataSelection::NONE);
     let mut notes = Vec::new();
     // Per setting label: (scores of all runs, logs, total seconds).
     let mut by_setting: BTreeMap<&str, (RunScores, usize, f64, usize)> = BTreeMap::new();
+    let mut model_by_setting: BTreeMap<&str, String> = BTreeMap::new();
     let mut references = RunScores::default();
     let mut reference_logs = 0usize;
     // Per camera count: scores, logs, run-level agreement.
@@ -755,14 +817,16 @@ pub fn evaluate(
                 continue;
             }
             let first_pose_run = role.pose && label == "none";
+            let setting_discovery = discovery_for(&mut predictors, selection);
             let mut gt_predictor;
-            let predictor: &mut dyn WindowPredictor = match &mut predictors {
-                Predictors::Model(model, _) => model.as_mut(),
-                Predictors::GroundTruth => {
+            let predictor: &mut dyn WindowPredictor = match predictors.for_selection(selection) {
+                Some(model) => &mut model.predictor,
+                None => {
                     gt_predictor = GroundTruthPredictor::new(&info, ModelConfig::small())?;
                     &mut gt_predictor
                 }
             };
+            let model_name = predictor.name();
             let mut sink = EvalSink {
                 truth: &truth,
                 scores: RunScores::default(),
@@ -775,7 +839,7 @@ pub fn evaluate(
                 window: options.window.clone(),
                 point_filter: crate::out::ConfidenceFilter::AtLeast(options.confidence_threshold),
                 rigid_rig,
-                discovery: discovery_config.clone(),
+                discovery: setting_discovery,
                 ..Default::default()
             };
             let output = scratch_output(run_index);
@@ -833,6 +897,7 @@ pub fn evaluate(
                 }
             }
             if role.pose {
+                model_by_setting.insert(label, model_name.clone());
                 let entry = by_setting.entry(label).or_default();
                 entry.0.pose.append(&mut scores.pose);
                 entry.0.points.append(&mut scores.points);
@@ -853,6 +918,7 @@ pub fn evaluate(
         pose.push(PoseRow {
             method: method.trim().to_string(),
             metadata: label.to_string(),
+            model: model_by_setting.get(label).cloned().unwrap_or_default(),
             metrics: mean_pose(&scores.pose),
             windows: scores.pose.len(),
             logs: *logs,
@@ -880,6 +946,7 @@ pub fn evaluate(
             pose.push(PoseRow {
                 method: method.to_string(),
                 metadata: "-".into(),
+                model: "-".into(),
                 metrics: mean_pose(rows),
                 windows: rows.len(),
                 logs: reference_logs,

@@ -29,6 +29,7 @@ mod metadata;
 mod ops;
 mod par_buffer;
 mod rig3r;
+mod shipped;
 mod trainable_attention;
 mod trainable_layer_norm;
 mod transformer;
@@ -47,6 +48,9 @@ pub use ops::OpsMode;
 pub use rig3r::{
     FramePrediction, ModelInput, ParamCount, Prediction, Rig3r, StageSeconds, CONFIG_FILE,
     WEIGHTS_FILE,
+};
+pub use shipped::{
+    default_model_dir, metadata_free_model_dir, shipped_model_dir, shipped_models_dir,
 };
 
 /// Errors of the model stage.
