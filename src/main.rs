@@ -305,14 +305,13 @@ fn print_calibration_audit(calibration: &rig3r::pipeline::RigCalibration) {
 /// calibration the default needs), since without metadata it is much better
 /// (models/metadata-free/README.md); else the default.
 fn shipped_model_for(
-    log: &std::path::Path,
+    info: &rig3r::log::LogInfo,
     metadata: Option<rig3r::rig::MetadataSelection>,
-) -> anyhow::Result<PathBuf> {
+) -> PathBuf {
     use rig3r::rig::MetadataSelection;
     let without_metadata = match metadata {
         Some(selection) => selection == MetadataSelection::NONE,
         None => {
-            let info = LogReader::open(log)?.info;
             let reference = rig3r::rig::reference_camera(&info.cameras);
             MetadataSelection::default_for(&info.cameras, reference).0 == MetadataSelection::NONE
         }
@@ -325,7 +324,7 @@ fn shipped_model_for(
             rig3r::model::default_model_dir().display()
         );
     }
-    Ok(dir)
+    dir
 }
 
 fn main() {
@@ -429,14 +428,22 @@ fn run(cli: Cli) -> Result<()> {
                     output.display()
                 );
             }
+            // The log is scanned once: the model choice, the ground-truth double and the
+            // Rerun recording read what they need from this scan, and the pipeline runs on it.
+            let started = std::time::Instant::now();
+            let scanned = rig3r::pipeline::ScannedLog::open(&log)?;
             #[cfg(feature = "rerun")]
             let mut rrd_sink = match &rrd {
                 Some(path) => {
-                    let info = LogReader::open(&log)?.info;
+                    let info = &scanned.reader.info;
                     let reference = rig3r::rig::reference_camera(&info.cameras);
                     let names: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
                     // The world is turned z-up when the reference camera's mounting is known.
-                    let z_up = info.cameras[reference].base_from_cam.is_some();
+                    // (`get`: a log without cameras fails in the pipeline, with the reason.)
+                    let z_up = info
+                        .cameras
+                        .get(reference)
+                        .is_some_and(|camera| camera.base_from_cam.is_some());
                     Some(rig3r::out::rrd::RrdSink::create(
                         path,
                         &[log.as_path(), output.as_path()],
@@ -463,9 +470,8 @@ fn run(cli: Cli) -> Result<()> {
             // --discovery, else the model directory's discovery.json, else the defaults.
             let mut model_discovery = None;
             let mut predictor: Box<dyn rig3r::pipeline::WindowPredictor> = if ground_truth_raymaps {
-                let info = LogReader::open(&log)?.info;
                 Box::new(rig3r::pipeline::GroundTruthPredictor::new(
-                    &info,
+                    &scanned.reader.info,
                     rig3r::model::ModelConfig::small(),
                 )?)
             } else if random_weights {
@@ -478,7 +484,7 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 let dir = match model {
                     Some(dir) => dir,
-                    None => shipped_model_for(&log, metadata)?,
+                    None => shipped_model_for(&scanned.reader.info, metadata),
                 };
                 if !dir.join(rig3r::model::CONFIG_FILE).exists() {
                     bail!(
@@ -496,9 +502,10 @@ fn run(cli: Cli) -> Result<()> {
             };
             options.discovery = discovery.or(model_discovery).unwrap_or_default();
             let bar = rig3r::util::progress::bar(0, "windows");
-            let mut run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| {
-                rig3r::pipeline::process_with_sink(
-                    &log,
+            let run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| {
+                rig3r::pipeline::process_scanned_with_sink(
+                    scanned,
+                    started,
                     &output,
                     predictor.as_mut(),
                     &options,

@@ -211,25 +211,63 @@ pub fn process(
     process_with_sink(input, output, predictor, options, on_window, &mut ())
 }
 
+/// A log scanned once (channels, cameras, calibration), for a caller that
+/// looks at it before it picks the model: [`process_scanned_with_sink`]
+/// then does not read the log a second time to learn the same.
+pub struct ScannedLog {
+    pub reader: LogReader,
+    /// Seconds the scan took (the report's demux stage).
+    pub scan_s: f64,
+}
+
+impl ScannedLog {
+    pub fn open(input: &Path) -> Result<ScannedLog, PipelineError> {
+        let clock = Instant::now();
+        let reader = LogReader::open(input)?;
+        Ok(ScannedLog {
+            reader,
+            scan_s: clock.elapsed().as_secs_f64(),
+        })
+    }
+}
+
 /// [`process`], also handing every window's decoded cameras and placed frames to `sink`.
 pub fn process_with_sink(
     input: &Path,
     output: &Path,
     predictor: &mut dyn WindowPredictor,
     options: &ProcessOptions,
-    mut on_window: impl FnMut(usize, usize),
+    on_window: impl FnMut(usize, usize),
     sink: &mut dyn WindowSink,
 ) -> Result<ProcessReport, PipelineError> {
     let started = Instant::now();
+    let scanned = ScannedLog::open(input)?;
+    process_scanned_with_sink(
+        scanned, started, output, predictor, options, on_window, sink,
+    )
+}
+
+/// [`process_with_sink`] on a log already scanned; `started` is when the run
+/// began (the scan included), for the report's total time.
+pub fn process_scanned_with_sink(
+    scanned: ScannedLog,
+    started: Instant,
+    output: &Path,
+    predictor: &mut dyn WindowPredictor,
+    options: &ProcessOptions,
+    mut on_window: impl FnMut(usize, usize),
+    sink: &mut dyn WindowSink,
+) -> Result<ProcessReport, PipelineError> {
     options
         .discovery
         .validate()
         .map_err(|reason| PipelineError::Input(format!("rig discovery config: {reason}")))?;
     let mut times = StageTimes::default();
-    let clock = Instant::now();
-    let reader = LogReader::open(input)?;
+    let ScannedLog { reader, scan_s } = scanned;
     reader.require_cameras()?;
-    times.demux_s += clock.elapsed().as_secs_f64();
+    times.demux_s += scan_s;
+    let input = reader.info.path.clone();
+    let input = input.as_path();
     let info = &reader.info;
     let mut warnings: Vec<String> = info.warnings.clone();
     let reference = reference_camera(&info.cameras);
