@@ -430,7 +430,6 @@ fn run(cli: Cli) -> Result<()> {
             }
             // The log is scanned once: the model choice, the ground-truth double and the
             // Rerun recording read what they need from this scan, and the pipeline runs on it.
-            let started = std::time::Instant::now();
             let scanned = rig3r::pipeline::ScannedLog::open(&log)?;
             #[cfg(feature = "rerun")]
             let mut rrd_sink = match &rrd {
@@ -505,7 +504,6 @@ fn run(cli: Cli) -> Result<()> {
             let run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| {
                 rig3r::pipeline::process_scanned_with_sink(
                     scanned,
-                    started,
                     &output,
                     predictor.as_mut(),
                     &options,

@@ -216,17 +216,20 @@ pub fn process(
 /// then does not read the log a second time to learn the same.
 pub struct ScannedLog {
     pub reader: LogReader,
+    /// When the scan began: the run's total time counts from here.
+    pub started: Instant,
     /// Seconds the scan took (the report's demux stage).
     pub scan_s: f64,
 }
 
 impl ScannedLog {
     pub fn open(input: &Path) -> Result<ScannedLog, PipelineError> {
-        let clock = Instant::now();
+        let started = Instant::now();
         let reader = LogReader::open(input)?;
         Ok(ScannedLog {
             reader,
-            scan_s: clock.elapsed().as_secs_f64(),
+            started,
+            scan_s: started.elapsed().as_secs_f64(),
         })
     }
 }
@@ -240,18 +243,13 @@ pub fn process_with_sink(
     on_window: impl FnMut(usize, usize),
     sink: &mut dyn WindowSink,
 ) -> Result<ProcessReport, PipelineError> {
-    let started = Instant::now();
     let scanned = ScannedLog::open(input)?;
-    process_scanned_with_sink(
-        scanned, started, output, predictor, options, on_window, sink,
-    )
+    process_scanned_with_sink(scanned, output, predictor, options, on_window, sink)
 }
 
-/// [`process_with_sink`] on a log already scanned; `started` is when the run
-/// began (the scan included), for the report's total time.
+/// [`process_with_sink`] on a log already scanned.
 pub fn process_scanned_with_sink(
     scanned: ScannedLog,
-    started: Instant,
     output: &Path,
     predictor: &mut dyn WindowPredictor,
     options: &ProcessOptions,
@@ -263,7 +261,11 @@ pub fn process_scanned_with_sink(
         .validate()
         .map_err(|reason| PipelineError::Input(format!("rig discovery config: {reason}")))?;
     let mut times = StageTimes::default();
-    let ScannedLog { reader, scan_s } = scanned;
+    let ScannedLog {
+        reader,
+        started,
+        scan_s,
+    } = scanned;
     reader.require_cameras()?;
     times.demux_s += scan_s;
     let input = reader.info.path.clone();
