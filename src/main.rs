@@ -275,7 +275,7 @@ fn print_calibration_audit(calibration: &rig3r::pipeline::RigCalibration) {
     );
     println!(
         "  {:<16} {:>7} {:>12} {:>16} {:>8} {:>8}",
-        "camera", "samples", "rotation", "translation", "fx", "fy"
+        "camera", "frames", "rotation", "translation", "fx", "fy"
     );
     let percent = |p: Option<f64>| p.map_or_else(|| "-".to_string(), |p| format!("{p:+.1}%"));
     for camera in &calibration.cameras {

@@ -2,6 +2,8 @@
 //! raymaps (each camera's pose in the rig frame and its intrinsics), and its
 //! audit against the log's nominal calibration.
 
+use std::collections::BTreeSet;
+
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
@@ -25,8 +27,11 @@ pub struct CalibrationAudit {
 pub struct RigCameraEstimate {
     pub name: String,
     pub frame_id: String,
-    /// Frames that contributed.
+    /// Distinct frames (timestamps) that contributed.
     pub frames: usize,
+    /// Rig raymap estimates that contributed: a frame counts once per window
+    /// it is in, and windows overlap (`--stride`).
+    pub samples: usize,
     /// rig_from_cam (rig = reference camera frame): translation and rotation quaternion x, y, z, w.
     pub translation: Option<[f64; 3]>,
     pub rotation_xyzw: Option<[f64; 4]>,
@@ -47,6 +52,7 @@ pub struct RigCalibration {
 struct CameraSamples {
     rotation_sum: Matrix3<f64>,
     translations: Vec<Vector3<f64>>,
+    frame_timestamps_ns: BTreeSet<u64>,
     fx: Vec<f64>,
     fy: Vec<f64>,
 }
@@ -79,6 +85,7 @@ impl RigCalibrationEstimator {
             if let Some(rig_from_cam) = frame.rig_from_cam {
                 samples.rotation_sum += rig_from_cam.rotation.to_rotation_matrix().into_inner();
                 samples.translations.push(rig_from_cam.translation.vector);
+                samples.frame_timestamps_ns.insert(frame.timestamp_ns);
             }
             if let Some(k) = &frame.rig_intrinsics {
                 samples.fx.push(k.fx);
@@ -138,7 +145,8 @@ impl RigCalibrationEstimator {
                 RigCameraEstimate {
                     name: camera.name.clone(),
                     frame_id: camera.frame_id.clone(),
-                    frames: samples.translations.len(),
+                    frames: samples.frame_timestamps_ns.len(),
+                    samples: samples.translations.len(),
                     translation: translation.map(|t| [t.x, t.y, t.z]),
                     rotation_xyzw: rotation.map(|q| [q.i, q.j, q.k, q.w]),
                     fx,
@@ -155,5 +163,66 @@ impl RigCalibrationEstimator {
             metric,
             cameras: estimates,
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::camera::Intrinsics;
+    use crate::pipeline::decode::DecodedFrame;
+    use nalgebra::Isometry3;
+
+    fn window(index: usize, timestamps_ns: &[u64]) -> WindowCameras {
+        let frames = timestamps_ns
+            .iter()
+            .enumerate()
+            .map(|(timestep, &timestamp_ns)| DecodedFrame {
+                camera: 0,
+                timestep,
+                timestamp_ns,
+                ref_from_cam: Isometry3::identity(),
+                intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
+                rig_from_cam: Some(Isometry3::translation(0.0, 0.0, 1.0)),
+                rig_intrinsics: None,
+                points_cam: Vec::new(),
+                colors: Vec::new(),
+                confidence: Vec::new(),
+            })
+            .collect();
+        WindowCameras {
+            window: index,
+            frames,
+            metres_per_unit: None,
+            metric: false,
+            failures: Vec::new(),
+            assumed_intrinsics: 0,
+        }
+    }
+
+    #[test]
+    fn frames_count_each_frame_once_and_samples_each_window_observation() {
+        let camera = CameraStream {
+            name: "front".into(),
+            topic: "/front".into(),
+            frame_id: "front".into(),
+            frame_count: 4,
+            timestamps_ns: vec![10, 20, 30, 40],
+            width: 64,
+            height: 64,
+            intrinsics: None,
+            calibration_topic: None,
+            calibration_changes: false,
+            base_frame: None,
+            base_from_cam: None,
+        };
+        let mut estimator = RigCalibrationEstimator::new(1);
+        // Overlapping windows: frames 20 and 30 are in both.
+        estimator.add(&window(0, &[10, 20, 30]));
+        estimator.add(&window(1, &[20, 30, 40]));
+        let calibration = estimator.estimate(&[camera], 0, None, false);
+        let front = &calibration.cameras[0];
+        assert_eq!((front.frames, front.samples), (4, 6));
+        assert_eq!(front.translation, Some([0.0, 0.0, 1.0]));
     }
 }
