@@ -235,7 +235,9 @@ fn run_discovery_joins_windows_of_different_scale() {
                 frames.push(decoded(camera, timestep, usable.then_some(noisy), *focal));
             }
         }
-        let clustering = discovery.add(&unscaled_window(window, frames)).clustering;
+        let clustering = discovery
+            .add(&crate::pipeline::WindowCameras::unscaled(window, frames))
+            .clustering;
         assert_eq!(clustering.cameras.len(), 3, "window {window}");
     }
     let found = discovery.finish(&front3_names());
@@ -285,21 +287,6 @@ fn front3_names() -> Vec<String> {
         .collect()
 }
 
-/// An unscaled window of decoded frames, as discovery reads it.
-fn unscaled_window(
-    window: usize,
-    frames: Vec<crate::pipeline::DecodedFrame>,
-) -> crate::pipeline::WindowCameras {
-    crate::pipeline::WindowCameras {
-        window,
-        frames,
-        metres_per_unit: None,
-        metric: false,
-        failures: Vec::new(),
-        assumed_intrinsics: 0,
-    }
-}
-
 /// The discovered camera whose frames came mostly from channel `name`, and its rotation
 /// error (deg) against `truth`.
 fn camera_from<'a>(
@@ -345,7 +332,7 @@ fn run_discovery_leaves_out_a_cluster_whose_frames_were_all_assigned_earlier() {
                 frames.push(decoded(camera, timestep, Some(pose), *focal));
             }
         }
-        let cameras = unscaled_window(window, frames);
+        let cameras = crate::pipeline::WindowCameras::unscaled(window, frames);
         assert_eq!(discovery.add(&cameras).clustering.cameras.len(), 3);
     }
     let found = discovery.finish(&front3_names());
@@ -396,7 +383,7 @@ fn run_with_a_split(
                 frames.push(decoded(camera, timestep, Some(pose), *focal));
             }
         }
-        discovery.add(&unscaled_window(window, frames));
+        discovery.add(&crate::pipeline::WindowCameras::unscaled(window, frames));
     }
     discovery.finish(&front3_names())
 }

@@ -49,9 +49,7 @@ pub use rig3r::{
     FramePrediction, ModelInput, ParamCount, Prediction, Rig3r, StageSeconds, CONFIG_FILE,
     WEIGHTS_FILE,
 };
-pub use shipped::{
-    default_model_dir, metadata_free_model_dir, shipped_model_dir, shipped_models_dir,
-};
+pub use shipped::{default_model_dir, shipped_model_dir};
 
 /// Errors of the model stage.
 #[derive(Debug, thiserror::Error)]

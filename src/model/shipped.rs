@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use super::CONFIG_FILE;
 
 /// The shipped model directories (`models/` of the source tree).
-pub fn shipped_models_dir() -> PathBuf {
+fn shipped_models_dir() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("models")
 }
 
@@ -17,7 +17,7 @@ pub fn default_model_dir() -> PathBuf {
 }
 
 /// The model specialised for runs without metadata (`models/metadata-free/README.md`).
-pub fn metadata_free_model_dir() -> PathBuf {
+fn metadata_free_model_dir() -> PathBuf {
     shipped_models_dir().join("metadata-free")
 }
 

@@ -190,14 +190,7 @@ mod tests {
                 confidence: Vec::new(),
             })
             .collect();
-        WindowCameras {
-            window: index,
-            frames,
-            metres_per_unit: None,
-            metric: false,
-            failures: Vec::new(),
-            assumed_intrinsics: 0,
-        }
+        WindowCameras::unscaled(index, frames)
     }
 
     #[test]

@@ -49,6 +49,21 @@ pub struct WindowCameras {
     pub assumed_intrinsics: usize,
 }
 
+#[cfg(test)]
+impl WindowCameras {
+    /// A window of decoded frames without a metric scale (tests of the stages after decoding).
+    pub(crate) fn unscaled(window: usize, frames: Vec<DecodedFrame>) -> WindowCameras {
+        WindowCameras {
+            window,
+            frames,
+            metres_per_unit: None,
+            metric: false,
+            failures: Vec::new(),
+            assumed_intrinsics: 0,
+        }
+    }
+}
+
 /// Horizontal field of view assumed when neither the raymap nor the log gives intrinsics.
 const ASSUMED_HFOV_DEG: f64 = 60.0;
 
