@@ -1,6 +1,6 @@
 //! rig3r command line: thin clap front end over the library.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
@@ -327,6 +327,17 @@ fn shipped_model_for(
     dir
 }
 
+/// A model directory for `process`, as a boxed predictor and its discovery clustering.
+fn load_model(
+    dir: &Path,
+) -> Result<(
+    Box<dyn rig3r::pipeline::WindowPredictor>,
+    rig3r::discovery::DiscoveryConfig,
+)> {
+    let loaded = rig3r::pipeline::LoadedModel::load_dir(dir, &candle_core::Device::Cpu)?;
+    Ok((Box::new(loaded.predictor), loaded.discovery))
+}
+
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -428,6 +439,13 @@ fn run(cli: Cli) -> Result<()> {
                     output.display()
                 );
             }
+            rig3r::model::tune_allocator();
+            // An explicit model is loaded before the scan, which reads the whole log: a bad
+            // model directory fails at once.
+            let explicit_model = match (&model, ground_truth_raymaps || random_weights) {
+                (Some(dir), false) => Some(load_model(dir)?),
+                _ => None,
+            };
             // The log is scanned once: the model choice, the ground-truth double and the
             // Rerun recording read what they need from this scan, and the pipeline runs on it.
             let scanned = rig3r::pipeline::ScannedLog::open(&log)?;
@@ -454,7 +472,6 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 None => None,
             };
-            rig3r::model::tune_allocator();
             let mut options = rig3r::pipeline::ProcessOptions {
                 metadata,
                 window: rig3r::rig::WindowConfig {
@@ -481,23 +498,12 @@ fn run(cli: Cli) -> Result<()> {
                     name: "small preset, random weights (seed 0)".into(),
                 })
             } else {
-                let dir = match model {
-                    Some(dir) => dir,
-                    None => shipped_model_for(&scanned.reader.info, metadata),
+                let (predictor, clustering) = match explicit_model {
+                    Some(loaded) => loaded,
+                    None => load_model(&shipped_model_for(&scanned.reader.info, metadata))?,
                 };
-                if !dir.join(rig3r::model::CONFIG_FILE).exists() {
-                    bail!(
-                        "no model at {} (a model directory holds config.json and model.safetensors): pass --model DIR, or --random-weights to check the plumbing",
-                        dir.display()
-                    );
-                }
-                let model = rig3r::model::Rig3r::load_dir(&dir, &candle_core::Device::Cpu)
-                    .with_context(|| format!("loading the model in {}", dir.display()))?;
-                model_discovery = Some(rig3r::discovery::DiscoveryConfig::for_model_dir(&dir)?);
-                Box::new(rig3r::pipeline::ModelPredictor {
-                    model,
-                    name: dir.display().to_string(),
-                })
+                model_discovery = Some(clustering);
+                predictor
             };
             options.discovery = discovery.or(model_discovery).unwrap_or_default();
             let bar = rig3r::util::progress::bar(0, "windows");

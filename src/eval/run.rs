@@ -41,8 +41,8 @@ use crate::discovery::DiscoveryConfig;
 use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
-    process_with_sink, GroundTruthPredictor, ModelPredictor, PipelineError, ProcessOptions,
-    WindowOutput, WindowPredictor, WindowSink,
+    process_with_sink, GroundTruthPredictor, LoadedModel, ModelPredictor, PipelineError,
+    ProcessOptions, WindowOutput, WindowPredictor, WindowSink,
 };
 use crate::rig::{MetadataSelection, WindowConfig};
 use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
@@ -96,6 +96,25 @@ pub enum PredictorChoice {
     RandomWeights,
     /// The ground-truth raymap test double.
     GroundTruth,
+}
+
+impl PredictorChoice {
+    /// Fails at once on a model directory that cannot load, before the held-out set
+    /// is synthesized and the logs are read (the weights themselves load later).
+    pub fn check(&self) -> Result<(), EvalError> {
+        let dirs = match self {
+            PredictorChoice::DefaultModel => vec![
+                crate::model::default_model_dir(),
+                crate::model::shipped_model_dir(true),
+            ],
+            PredictorChoice::ModelDir(dir) => vec![dir.clone()],
+            PredictorChoice::RandomWeights | PredictorChoice::GroundTruth => Vec::new(),
+        };
+        for dir in dirs {
+            LoadedModel::check_dir(&dir)?;
+        }
+        Ok(())
+    }
 }
 
 /// What the held-out set and the evaluated logs are used for.
@@ -653,34 +672,6 @@ fn mean(values: &[f64]) -> Option<f64> {
     (!values.is_empty()).then(|| values.iter().sum::<f64>() / values.len() as f64)
 }
 
-/// A model with its directory's discovery clustering.
-struct LoadedModel {
-    predictor: ModelPredictor,
-    discovery: DiscoveryConfig,
-}
-
-impl LoadedModel {
-    fn load_dir(dir: &Path, device: &candle_core::Device) -> Result<LoadedModel, EvalError> {
-        if !dir.join(crate::model::CONFIG_FILE).exists() {
-            return Err(EvalError::Model(format!(
-                "no model at {}: pass --model DIR, --random-weights or --ground-truth-raymaps",
-                dir.display()
-            )));
-        }
-        let model = Rig3r::load_dir(dir, device)
-            .map_err(|e| EvalError::Model(format!("loading {}: {e}", dir.display())))?;
-        let discovery =
-            DiscoveryConfig::for_model_dir(dir).map_err(|e| EvalError::Model(e.to_string()))?;
-        Ok(LoadedModel {
-            predictor: ModelPredictor {
-                model,
-                name: dir.display().to_string(),
-            },
-            discovery,
-        })
-    }
-}
-
 /// The models, loaded once for all logs; the ground-truth double per log.
 enum Predictors {
     Model {
@@ -1151,6 +1142,7 @@ pub fn run_cli(
     json: bool,
 ) -> Result<(), EvalError> {
     crate::model::tune_allocator();
+    predictor.check()?;
     let every = LogRole {
         pose: true,
         discovery: true,

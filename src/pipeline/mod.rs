@@ -27,7 +27,7 @@ use crate::rig::{
 use crate::stitch::{PlacedFrame, Stitcher, WindowAlignment, WindowFramePose, WindowPoses};
 pub use calibration::{RigCalibration, RigCalibrationEstimator};
 pub use decode::{decode_window, DecodedFrame, WindowCameras};
-pub use predict::{GroundTruthPredictor, ModelPredictor, WindowPredictor};
+pub use predict::{GroundTruthPredictor, LoadedModel, ModelPredictor, WindowPredictor};
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {

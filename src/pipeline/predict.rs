@@ -1,6 +1,8 @@
 //! The model stage behind one trait, so the pipeline can run the network or
 //! a test double that returns ground-truth raymaps.
 
+use std::path::Path;
+
 use candle_core::Tensor;
 use nalgebra::Isometry3;
 
@@ -23,6 +25,44 @@ pub trait WindowPredictor {
 pub struct ModelPredictor {
     pub model: Rig3r,
     pub name: String,
+}
+
+/// A model directory loaded: the network and the rig discovery clustering
+/// tuned for it (the directory's `discovery.json`, else the defaults).
+pub struct LoadedModel {
+    pub predictor: ModelPredictor,
+    pub discovery: crate::discovery::DiscoveryConfig,
+}
+
+impl LoadedModel {
+    pub fn load_dir(
+        dir: &Path,
+        device: &candle_core::Device,
+    ) -> Result<LoadedModel, PipelineError> {
+        let discovery = Self::check_dir(dir)?;
+        let model = Rig3r::load_dir(dir, device)
+            .map_err(|e| PipelineError::Model(format!("loading {}: {e}", dir.display())))?;
+        Ok(LoadedModel {
+            predictor: ModelPredictor {
+                model,
+                name: dir.display().to_string(),
+            },
+            discovery,
+        })
+    }
+
+    /// The cheap part of [`LoadedModel::load_dir`], for a clear error before long work:
+    /// the directory holds a model config, and its discovery clustering (returned) is valid.
+    pub fn check_dir(dir: &Path) -> Result<crate::discovery::DiscoveryConfig, PipelineError> {
+        if !dir.join(crate::model::CONFIG_FILE).exists() {
+            return Err(PipelineError::Model(format!(
+                "no model at {} (a model directory holds config.json and model.safetensors): pass --model DIR, or --random-weights to check the plumbing",
+                dir.display()
+            )));
+        }
+        crate::discovery::DiscoveryConfig::for_model_dir(dir)
+            .map_err(|e| PipelineError::Model(e.to_string()))
+    }
 }
 
 impl WindowPredictor for ModelPredictor {
