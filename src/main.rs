@@ -534,11 +534,18 @@ fn run(cli: Cli) -> Result<()> {
             let run = result?;
             #[cfg(feature = "rerun")]
             let rrd_done = match (rrd_sink, &rrd) {
-                (Some(sink), Some(path)) => {
+                (Some(mut sink), Some(path)) => {
+                    let rig_note = match &run.discovered_rig {
+                        Some(rig) => format!(
+                            ", the discovered rig ({} cameras)",
+                            sink.log_discovered_rig(rig)?
+                        ),
+                        None => String::new(),
+                    };
                     let (frames, points) = sink.counts();
                     sink.finish()?;
                     Some(format!(
-                        "wrote {}: {frames} frames, {points} points",
+                        "wrote {}: {frames} frames, {points} points{rig_note}",
                         path.display()
                     ))
                 }

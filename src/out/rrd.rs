@@ -11,6 +11,11 @@
 //! | `world/cam/<cam>/image` | Pinhole (RDF) and the letterboxed model-input Image |
 //! | `world/cam/<cam>/points` | Points3D in the camera frame, coloured, confidence-filtered |
 //! | `world/trajectory` | LineStrips3D: the reference camera's centres so far |
+//! | `discovered_rig` | ViewCoordinates RDF, Points3D (camera centres, labelled) and Arrows3D (optical axes); static, only after rig discovery |
+//!
+//! `discovered_rig` is a space of its own: the rig that discovery found
+//! (`--metadata none`), in the frame of discovered camera 0, in the units of
+//! the MCAP's `/rig3r/discovered_rig` (metres when the run is metric).
 //!
 //! The image is the model's letterboxed input, so the pinhole is the estimated
 //! camera taken through the same letterbox (model-size resolution), which keeps
@@ -26,10 +31,11 @@ use std::path::{Path, PathBuf};
 
 use rerun::components::ViewCoordinates as ViewCoordinatesComponent;
 use rerun::{
-    Image, LineStrips3D, Pinhole, Points3D, Quaternion, RecordingStream, RecordingStreamBuilder,
-    Transform3D, ViewCoordinates,
+    Arrows3D, Image, LineStrips3D, Pinhole, Points3D, Quaternion, RecordingStream,
+    RecordingStreamBuilder, Transform3D, ViewCoordinates,
 };
 
+use crate::discovery::DiscoveredRig;
 use crate::out::{sanitize_name, ConfidenceFilter};
 use crate::pipeline::{DecodedFrame, PipelineError, WindowOutput, WindowSink};
 use crate::util::atomic_file::AtomicFile;
@@ -189,6 +195,70 @@ impl RrdSink {
         self.frames += 1;
         self.points += kept;
         Ok(())
+    }
+
+    /// Log the rig that discovery found as the static space `discovered_rig`:
+    /// each camera's centre, labelled with its id, the channel most of its frames
+    /// came from and its frame count, and its optical axis as an arrow. Returns
+    /// the cameras logged (a camera with a non-finite pose is left out).
+    pub fn log_discovered_rig(&mut self, rig: &DiscoveredRig) -> Result<usize, PipelineError> {
+        let cameras: Vec<_> = rig
+            .cameras
+            .iter()
+            .map(|camera| (camera, camera.rig_from_cam()))
+            .filter(|(_, pose)| {
+                pose.translation.vector.iter().all(|v| v.is_finite())
+                    && pose.rotation.coords.iter().all(|v| v.is_finite())
+            })
+            .collect();
+        if cameras.is_empty() {
+            return Ok(0);
+        }
+        // Arrows a third of the rig's mean camera distance long (1 rig unit for one camera).
+        let extent = cameras
+            .iter()
+            .map(|(_, pose)| pose.translation.vector.norm())
+            .filter(|d| *d > 1e-9)
+            .collect::<Vec<_>>();
+        let extent = if extent.is_empty() {
+            1.0
+        } else {
+            extent.iter().sum::<f64>() / extent.len() as f64
+        };
+        let mut centres = Vec::new();
+        let mut axes = Vec::new();
+        let mut labels = Vec::new();
+        for (camera, pose) in &cameras {
+            let c = pose.translation.vector;
+            let axis = pose.rotation * nalgebra::Vector3::z() * (extent / 3.0);
+            centres.push([c.x as f32, c.y as f32, c.z as f32]);
+            axes.push([axis.x as f32, axis.y as f32, axis.z as f32]);
+            labels.push(
+                match (&camera.log_camera, camera.log_camera_share_percent) {
+                    (Some(channel), Some(share)) => format!(
+                        "cam {}: {channel} {share:.0}% ({} frames)",
+                        camera.id, camera.frames
+                    ),
+                    _ => format!("cam {} ({} frames)", camera.id, camera.frames),
+                },
+            );
+        }
+        let rec = self.rec();
+        rec.log_static("discovered_rig", &ViewCoordinates::RDF())
+            .map_err(|e| self.error(e))?;
+        rec.log_static(
+            "discovered_rig/cameras",
+            &Points3D::new(centres.clone())
+                .with_labels(labels)
+                .with_radii([(extent / 20.0) as f32]),
+        )
+        .map_err(|e| self.error(e))?;
+        rec.log_static(
+            "discovered_rig/optical_axes",
+            &Arrows3D::from_vectors(axes).with_origins(centres),
+        )
+        .map_err(|e| self.error(e))?;
+        Ok(cameras.len())
     }
 
     /// Flush the recording, close the file and rename it into place.
@@ -409,6 +479,84 @@ mod tests {
                 String::from_utf8_lossy(&out.stderr)
             );
         }
+    }
+
+    #[test]
+    fn logs_the_discovered_rig_as_its_own_space() {
+        use crate::discovery::{DiscoveredCamera, DiscoveryConfig};
+        let dir = tempfile::tempdir().unwrap();
+        let dest = dir.path().join("rig.rrd");
+        let mut sink = RrdSink::create(
+            &dest,
+            &[],
+            &["front".into(), "left".into()],
+            0,
+            true,
+            ConfidenceFilter::AtLeast(1.5),
+        )
+        .unwrap();
+        let camera = |id: usize, translation: [f64; 3], channel: Option<&str>| DiscoveredCamera {
+            id,
+            frames: 10 + id,
+            translation,
+            rotation_xyzw: [0.0, 0.0, 0.0, 1.0],
+            focal_per_width: Some(0.8),
+            rotation_spread_deg: 1.0,
+            log_camera: channel.map(str::to_string),
+            log_camera_share_percent: channel.map(|_| 96.0),
+        };
+        let rig = DiscoveredRig {
+            cameras: vec![
+                camera(0, [0.0, 0.0, 0.0], Some("front")),
+                camera(1, [1.5, 0.0, -0.5], None),
+                // A non-finite pose is left out, as in the MCAP.
+                camera(2, [f64::NAN, 0.0, 0.0], Some("left")),
+            ],
+            metric: true,
+            units: "metres".into(),
+            windows: 3,
+            channel_agreement_percent: Some(96.0),
+            dropped_cameras: 0,
+            absorbed_cameras: 0,
+            frames: Vec::new(),
+            clustering: DiscoveryConfig::default(),
+        };
+        assert_eq!(sink.log_discovered_rig(&rig).unwrap(), 2);
+        sink.finish().unwrap();
+
+        let python = Path::new(env!("CARGO_MANIFEST_DIR")).join(".venv/bin/python");
+        if !python.exists() {
+            eprintln!("no .venv/bin/python: the recording's values are not read back");
+            return;
+        }
+        let helper = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/rrd_rig3r.py");
+        let out = std::process::Command::new(&python)
+            .arg(&helper)
+            .arg(&dest)
+            .arg("/discovered_rig")
+            .output()
+            .unwrap();
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        let loaded: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+        let cameras = &loaded["/discovered_rig/cameras"]["values"];
+        let positions = cameras["Points3D:positions"][0].as_array().unwrap();
+        assert_eq!(positions.len(), 2, "{loaded}");
+        assert_eq!(positions[1], serde_json::json!([1.5, 0.0, -0.5]));
+        let labels = cameras["Points3D:labels"][0].as_array().unwrap();
+        assert_eq!(labels[0], "cam 0: front 96% (10 frames)");
+        assert_eq!(labels[1], "cam 1 (11 frames)");
+        let axes = &loaded["/discovered_rig/optical_axes"]["values"]["Arrows3D:vectors"][0];
+        // Identity rotations look along +z; a third of the mean distance (1.58 m) long.
+        let axis = axes[1].as_array().unwrap();
+        assert_eq!(axis[0], 0.0);
+        assert!(
+            (axis[2].as_f64().unwrap() - 1.5811 / 3.0).abs() < 1e-3,
+            "{axes}"
+        );
     }
 
     #[test]

@@ -1,9 +1,10 @@
 """Print, as JSON, what Rerun loaded for the /rig3r/ entities of an .rrd.
 
-Usage: python rrd_rig3r.py OUT.rrd
+Usage: python rrd_rig3r.py OUT.rrd [PREFIX]
 Output: {entity: {"columns": [...], "rows": n, "values": {column: [per-row value]}}}
-for every entity under /rig3r/, leaving out the raw McapChannel/McapSchema
-columns. Used by tests/rerun_loader.rs, which asserts on the values.
+for every entity under PREFIX (default /rig3r/), leaving out the raw
+McapChannel/McapSchema columns. Used by tests/rerun_loader.rs and the
+`rerun`-feature tests of src/out/rrd.rs, which assert on the values.
 """
 
 import json
@@ -13,9 +14,10 @@ import rerun.chunk
 
 
 def main() -> None:
+    prefix = sys.argv[2] if len(sys.argv) > 2 else "/rig3r/"
     entities = {}
     for chunk in rerun.chunk.RrdReader(sys.argv[1]).stream():
-        if not chunk.entity_path.startswith("/rig3r/"):
+        if not chunk.entity_path.startswith(prefix):
             continue
         batch = chunk.to_record_batch()
         names = [
