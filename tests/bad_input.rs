@@ -249,46 +249,39 @@ fn model_dir_with_a_bad_discovery_config_is_a_clear_error() {
 
 #[test]
 fn a_missing_model_is_reported_before_the_log_is_read() {
-    let binary = env!("CARGO_BIN_EXE_rig3r");
     let dir = tempfile::tempdir().unwrap();
     let missing_model = dir.path().join("no-such-model");
+    // Runs rig3r with `args` and `--model <missing>`; it must fail and name the model.
+    let model_error = |args: &[&std::ffi::OsStr]| {
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+            .args(args)
+            .arg("--model")
+            .arg(&missing_model)
+            .output()
+            .unwrap();
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr).to_string();
+        assert!(
+            stderr.contains("no model at")
+                && stderr.contains("no-such-model")
+                && !stderr.contains("panicked"),
+            "{stderr}"
+        );
+        stderr
+    };
     // The log does not exist either: the model error comes first, so nothing was read.
-    let output = std::process::Command::new(binary)
-        .arg("process")
-        .arg("/nonexistent/drive.mcap")
-        .arg("-o")
-        .arg(dir.path().join("out.mcap"))
-        .arg("--model")
-        .arg(&missing_model)
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        stderr.contains("no model at") && stderr.contains("no-such-model"),
-        "{stderr}"
-    );
-    assert!(
-        !stderr.contains("drive.mcap") && !stderr.contains("panicked"),
-        "{stderr}"
-    );
+    let out = dir.path().join("out.mcap");
+    let stderr = model_error(&[
+        "process".as_ref(),
+        "/nonexistent/drive.mcap".as_ref(),
+        "-o".as_ref(),
+        out.as_os_str(),
+    ]);
+    assert!(!stderr.contains("drive.mcap"), "{stderr}");
 
     // eval checks the model before it synthesizes a missing held-out set.
     let held_out = dir.path().join("held-out");
-    let output = std::process::Command::new(binary)
-        .arg("eval")
-        .arg("--held-out")
-        .arg(&held_out)
-        .arg("--model")
-        .arg(&missing_model)
-        .output()
-        .unwrap();
-    assert!(!output.status.success());
-    let stderr = String::from_utf8_lossy(&output.stderr);
-    assert!(
-        stderr.contains("no model at") && stderr.contains("no-such-model"),
-        "{stderr}"
-    );
+    model_error(&["eval".as_ref(), "--held-out".as_ref(), held_out.as_os_str()]);
     assert!(
         !held_out.exists(),
         "the held-out set was synthesized before the model check"
