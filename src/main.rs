@@ -441,11 +441,8 @@ fn run(cli: Cli) -> Result<()> {
             }
             rig3r::model::tune_allocator();
             // An explicit model is loaded before the scan, which reads the whole log: a bad
-            // model directory fails at once.
-            let explicit_model = match (&model, ground_truth_raymaps || random_weights) {
-                (Some(dir), false) => Some(load_model(dir)?),
-                _ => None,
-            };
+            // model directory fails at once (clap keeps --model apart from the two doubles).
+            let explicit_model = model.as_deref().map(load_model).transpose()?;
             // The log is scanned once: the model choice, the ground-truth double and the
             // Rerun recording read what they need from this scan, and the pipeline runs on it.
             let scanned = rig3r::pipeline::ScannedLog::open(&log)?;
