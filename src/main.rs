@@ -118,9 +118,10 @@ enum Command {
         /// keeps the points with confidence at least that (confidence is 1 + exp(x) > 1).
         #[arg(long, default_value_t = rig3r::out::ConfidenceFilter::default())]
         confidence: rig3r::out::ConfidenceFilter,
-        /// Keep every camera's own pose estimate. By default, when the model is given the rig
-        /// calibration, the cameras of each timestep are placed from one fused rig pose, so they
-        /// keep their calibrated mounting.
+        /// Keep every camera's own pose estimate. By default the cameras of each timestep are
+        /// placed as one rigid body: from one fused rig pose and the calibrated mounting when the
+        /// model is given the rig calibration, else from a rig pose per timestep and a mounting
+        /// per channel estimated from the window's own poses.
         #[arg(long)]
         no_rigid_rig: bool,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
@@ -477,7 +478,11 @@ fn run(cli: Cli) -> Result<()> {
                     frame_budget,
                 },
                 point_filter: confidence,
-                rigid_rig: !no_rigid_rig,
+                rigid_rig: if no_rigid_rig {
+                    rig3r::pipeline::RigidRig::Off
+                } else {
+                    rig3r::pipeline::RigidRig::Estimated
+                },
                 ..Default::default()
             };
             // --discovery, else the model directory's discovery.json, else the defaults.

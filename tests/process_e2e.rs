@@ -10,7 +10,7 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use prost::Message as _;
 use rig3r::log::{interpolate_pose, LogReader};
 use rig3r::model::{ModelConfig, Rig3r};
-use rig3r::pipeline::{process, GroundTruthPredictor, ModelPredictor, ProcessOptions};
+use rig3r::pipeline::{process, GroundTruthPredictor, ModelPredictor, ProcessOptions, RigidRig};
 use rig3r::rig::{reference_camera, MetadataSelection};
 use rig3r::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
 
@@ -275,6 +275,27 @@ fn log_without_calibration_runs_unstructured_and_says_so() {
     );
     assert!(!report.metric && report.scale_note.contains("up to scale"));
     assert_eq!(report.frames_posed, 20);
+    // Without calibration the two channels are still bolted together: each window's frames
+    // are placed from a rig estimated by channel and timestep, unless rigidity is off.
+    assert_eq!(report.rig_fused_frames, 0);
+    assert!(
+        report.estimated_rig_frames >= 20,
+        "{}",
+        report.estimated_rig_frames
+    );
+    let mut predictor = random_predictor(1);
+    let loose = process(
+        &input,
+        &dir.path().join("loose.mcap"),
+        &mut predictor,
+        &ProcessOptions {
+            rigid_rig: RigidRig::Off,
+            ..Default::default()
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!((loose.frames_posed, loose.estimated_rig_frames), (20, 0));
 
     // Asking for rig metadata without calibration is a clear error naming the camera.
     let options = ProcessOptions {

@@ -42,7 +42,7 @@ use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
     process_with_sink, GroundTruthPredictor, LoadedModel, ModelPredictor, PipelineError,
-    ProcessOptions, WindowOutput, WindowPredictor, WindowSink,
+    ProcessOptions, RigidRig, WindowOutput, WindowPredictor, WindowSink,
 };
 use crate::rig::{MetadataSelection, WindowConfig};
 use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
@@ -315,12 +315,16 @@ struct Setting {
     label: &'static str,
     method: &'static str,
     selection: MetadataSelection,
-    rigid_rig: bool,
+    rigid_rig: RigidRig,
 }
 
 /// The metadata settings of the tables. Every setting runs the pipeline as
-/// `process` does (rig fusion where the rig is given); "all-raw" is
-/// Calib with each camera's own pose, i.e. the model's poses as they are.
+/// `process` does where the rig is given (rig fusion); "all-raw" is Calib
+/// with each camera's own pose, i.e. the model's poses as they are. The
+/// paper's rows without the rig (Unstr and the ablation) keep the model's
+/// poses; "none-rigid" is what `process --metadata none` writes: Unstr placed
+/// from a rig estimated by channel and timestep, which the log tells the
+/// pipeline (not the model).
 fn settings() -> Vec<Setting> {
     let only = |f: &str| {
         f.parse::<MetadataSelection>()
@@ -332,18 +336,25 @@ fn settings() -> Vec<Setting> {
         selection,
         rigid_rig,
     };
+    use RigidRig::{Calibrated, Estimated, Off};
     vec![
-        setting("none", "Rig3R Unstr", MetadataSelection::NONE, true),
-        setting("all", "Rig3R Calib", MetadataSelection::ALL, true),
+        setting("none", "Rig3R Unstr", MetadataSelection::NONE, Calibrated),
+        setting(
+            "none-rigid",
+            "  Unstr, rig estimated by channel",
+            MetadataSelection::NONE,
+            Estimated,
+        ),
+        setting("all", "Rig3R Calib", MetadataSelection::ALL, Calibrated),
         setting(
             "all-raw",
             "  Calib, per-camera poses",
             MetadataSelection::ALL,
-            false,
+            Off,
         ),
-        setting("cam", "  cam only", only("cam"), true),
-        setting("time", "  time only", only("time"), true),
-        setting("rig", "  rig only", only("rig"), true),
+        setting("cam", "  cam only", only("cam"), Calibrated),
+        setting("time", "  time only", only("time"), Calibrated),
+        setting("rig", "  rig only", only("rig"), Calibrated),
     ]
 }
 
@@ -803,7 +814,9 @@ pub fn evaluate(
             rigid_rig,
         } in settings()
         {
-            let discovery_run = selection == MetadataSelection::NONE && role.discovery;
+            // Rig discovery is scored once per log (estimating the rig does not touch the
+            // rig raymaps it clusters).
+            let discovery_run = label == "none" && role.discovery;
             if !role.pose && !discovery_run {
                 continue;
             }

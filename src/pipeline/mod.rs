@@ -7,6 +7,7 @@
 
 pub mod calibration;
 pub mod decode;
+pub mod estimated_rig;
 pub mod predict;
 pub mod rigid;
 
@@ -51,7 +52,7 @@ pub enum PipelineError {
 }
 
 /// What `process` is asked to do.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct ProcessOptions {
     /// Metadata fields the model gets; None: all with calibration, none without.
     pub metadata: Option<MetadataSelection>,
@@ -61,26 +62,27 @@ pub struct ProcessOptions {
     pub point_filter: ConfidenceFilter,
     /// Model name and config as recorded in the output.
     pub model_name: String,
-    /// With rig metadata in a metric window, place the calibrated cameras of
-    /// each timestep from one fused rig pose (`rigid::fuse_rig_timesteps`).
-    pub rigid_rig: bool,
+    /// Whether the cameras of each timestep are placed as one rigid body.
+    pub rigid_rig: RigidRig,
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
     pub discovery: DiscoveryConfig,
 }
 
-impl Default for ProcessOptions {
-    fn default() -> Self {
-        ProcessOptions {
-            metadata: None,
-            window: WindowConfig::default(),
-            sync: SyncConfig::default(),
-            point_filter: ConfidenceFilter::default(),
-            model_name: String::new(),
-            rigid_rig: true,
-            discovery: DiscoveryConfig::default(),
-        }
-    }
+/// How the cameras of one timestep are tied together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum RigidRig {
+    /// Every camera keeps its own pose estimate.
+    Off,
+    /// Where the model was given the rig calibration (a metric window),
+    /// each timestep's cameras are placed from one fused rig pose
+    /// (`rigid::fuse_rig_timesteps`); other windows keep the model's poses.
+    Calibrated,
+    /// As `Calibrated`, and a window without calibration is placed from
+    /// per-timestep rig poses and per-channel mountings estimated from its
+    /// own poses (`estimated_rig::fuse_estimated_rig`).
+    #[default]
+    Estimated,
 }
 
 /// Seconds spent per stage.
@@ -132,6 +134,9 @@ pub struct ProcessReport {
     /// Frame poses placed from their timestep's fused rig pose (rig metadata, metric window;
     /// counted once per window, so frames of overlapping windows count more than once).
     pub rig_fused_frames: u64,
+    /// Frame poses placed from a rig estimated from the window's own poses (no calibration
+    /// given; counted as `rig_fused_frames` is).
+    pub estimated_rig_frames: u64,
     /// Whether poses and points are in metres (from the rig calibration) or up to scale.
     pub metric: bool,
     pub scale_note: String,
@@ -329,6 +334,7 @@ pub fn process_scanned_with_sink(
         discovery: (!metadata.rig).then(|| RigDiscovery::new(options.discovery.clone())),
         rigid_rig: options.rigid_rig,
         rig_fused_frames: 0,
+        estimated_rig_frames: 0,
     };
     let mut frame_errors = 0u64;
     let mut frames = reader.frames()?;
@@ -419,6 +425,7 @@ pub fn process_scanned_with_sink(
         frames_in_log: info.cameras.iter().map(|c| c.frame_count).sum(),
         frames_posed: state.frames_posed,
         rig_fused_frames: state.rig_fused_frames,
+        estimated_rig_frames: state.estimated_rig_frames,
         metric,
         scale_note,
         alignment: state.alignment,
@@ -518,6 +525,10 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             "rig_fused_frames".to_string(),
             report.rig_fused_frames.to_string(),
         ),
+        (
+            "estimated_rig_frames".to_string(),
+            report.estimated_rig_frames.to_string(),
+        ),
         ("metric".to_string(), report.metric.to_string()),
         ("scale_note".to_string(), report.scale_note.clone()),
         ("sync".to_string(), report.sync.join("; ")),
@@ -544,9 +555,11 @@ struct RunState {
     failures: usize,
     assumed_intrinsics: usize,
     discovery: Option<RigDiscovery>,
-    rigid_rig: bool,
+    rigid_rig: RigidRig,
     /// Frames placed from a fused rig pose.
     rig_fused_frames: u64,
+    /// Frames placed from an estimated rig (no calibration).
+    estimated_rig_frames: u64,
 }
 
 impl RunState {
@@ -570,8 +583,13 @@ impl RunState {
 
         let clock = Instant::now();
         let mut cameras = decode_window(window, &predictions, rig)?;
-        if self.rigid_rig {
-            self.rig_fused_frames += rigid::fuse_rig_timesteps(&mut cameras, window) as u64;
+        if self.rigid_rig != RigidRig::Off {
+            let fused = rigid::fuse_rig_timesteps(&mut cameras, window);
+            self.rig_fused_frames += fused as u64;
+            if fused == 0 && self.rigid_rig == RigidRig::Estimated {
+                self.estimated_rig_frames +=
+                    estimated_rig::fuse_estimated_rig(&mut cameras.frames) as u64;
+            }
         }
         times.decode_s += clock.elapsed().as_secs_f64();
         self.assumed_intrinsics += cameras.assumed_intrinsics;

@@ -132,20 +132,22 @@ fn place_from_rig(
                 Translation3::from(group.position + group.velocity * dt),
                 group.rotation * turn(dt),
             );
-            let frame = &mut frames[*index];
-            let ref_from_cam = ref_from_rig * rig_from_cam;
-            // The pointmap is predicted in the window's frame, not from the
-            // pose: keep each point where the model put it.
-            let new_from_old = ref_from_cam.inverse() * frame.ref_from_cam;
-            for p in &mut frame.points_cam {
-                let moved = new_from_old * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
-                *p = [moved.x as f32, moved.y as f32, moved.z as f32];
-            }
-            frame.ref_from_cam = ref_from_cam;
+            move_frame(&mut frames[*index], ref_from_rig * rig_from_cam);
             placed += 1;
         }
     }
     placed
+}
+
+/// Gives a frame a new pose. The pointmap is predicted in the window's
+/// frame, not from the pose: each point stays where the model put it.
+pub(super) fn move_frame(frame: &mut DecodedFrame, ref_from_cam: Isometry3<f64>) {
+    let new_from_old = ref_from_cam.inverse() * frame.ref_from_cam;
+    for p in &mut frame.points_cam {
+        let moved = new_from_old * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+        *p = [moved.x as f32, moved.y as f32, moved.z as f32];
+    }
+    frame.ref_from_cam = ref_from_cam;
 }
 
 /// (velocity, body-frame angular velocity) of timestep `k` of the first
@@ -177,7 +179,7 @@ fn rig_velocity(groups: &[RigTimestep], k: usize) -> (Vector3<f64>, Vector3<f64>
 
 /// Weights of the derivative at `at` of the polynomial through samples at
 /// `times` (2 or 3 of them, distinct); None when two times coincide.
-fn derivative_weights(times: &[f64], at: f64) -> Option<Vec<f64>> {
+pub(super) fn derivative_weights(times: &[f64], at: f64) -> Option<Vec<f64>> {
     let distinct = |a: f64, b: f64| (a - b).abs() > 1e-12;
     match times {
         [t0, t1] if distinct(*t0, *t1) => Some(vec![-1.0 / (t1 - t0), 1.0 / (t1 - t0)]),
@@ -207,7 +209,7 @@ struct RigTimestep {
 
 /// Per-axis median (robust to one camera that is far off); None when an
 /// axis has no finite value.
-fn median_vector(values: &[Vector3<f64>]) -> Option<Vector3<f64>> {
+pub(super) fn median_vector(values: &[Vector3<f64>]) -> Option<Vector3<f64>> {
     let axis_median = |axis: usize| median(values.iter().map(|v| v[axis]));
     Some(Vector3::new(
         axis_median(0)?,
