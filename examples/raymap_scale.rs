@@ -1,7 +1,10 @@
 //! How long a model's predicted translations are against the targets, on 12
-//! training-distribution 24-frame samples with every metadata field kept
-//! (the model card's ego-motion diagnosis):
+//! training-distribution 24-frame samples with every metadata field kept, or
+//! with none (`none`), and how far apart it puts the frames of different
+//! timesteps and of one timestep against the targets (the model cards'
+//! ego-motion diagnosis):
 //!   cargo run --release --example raymap_scale -- models/default
+//!   cargo run --release --example raymap_scale -- models/metadata-free none
 use nalgebra::Vector3;
 use rig3r::model::Rig3r;
 use rig3r::train::config::SynthSampleConfig;
@@ -11,11 +14,16 @@ use rig3r::util::stats::median;
 fn main() -> anyhow::Result<()> {
     let dir = std::env::args()
         .nth(1)
-        .ok_or_else(|| anyhow::anyhow!("usage: raymap_scale MODEL_DIR"))?;
+        .ok_or_else(|| anyhow::anyhow!("usage: raymap_scale MODEL_DIR [all|none]"))?;
+    let metadata_dropout = match std::env::args().nth(2).as_deref() {
+        None | Some("all") => 0.0,
+        Some("none") => 1.0,
+        Some(other) => anyhow::bail!("metadata is all or none, not {other}"),
+    };
     let device = candle_core::Device::Cpu;
     let model = Rig3r::load_dir(std::path::Path::new(&dir), &device)?;
     let config = SynthSampleConfig {
-        metadata_dropout: 0.0,
+        metadata_dropout,
         augment: false,
         crop_probability: 0.0,
         max_stride: 8,
@@ -23,6 +31,9 @@ fn main() -> anyhow::Result<()> {
     };
     let source = SynthSource::new(model.config(), 24, config);
     let (mut rig, mut pose, mut points) = (Vec::new(), Vec::new(), Vec::new());
+    // Distances between predicted centres over the targets', for frame pairs
+    // of different timesteps (ego motion) and of one timestep (the rig).
+    let (mut across_time, mut within_time) = (Vec::new(), Vec::new());
     for step in 0..12u64 {
         let sample = source.sample(77, 500_000 + step, 0)?;
         let prediction = model.forward(&sample.to_input(&device)?)?;
@@ -47,7 +58,23 @@ fn main() -> anyhow::Result<()> {
         let vector = |v: &[f32], k: usize| {
             Vector3::new(v[3 * k] as f64, v[3 * k + 1] as f64, v[3 * k + 2] as f64)
         };
-        for k in 0..sample.frames.len() {
+        let frames = sample.frames.len();
+        for i in 0..frames {
+            for j in i + 1..frames {
+                let target =
+                    (vector(&sample.pose_centres, i) - vector(&sample.pose_centres, j)).norm();
+                if target < 0.01 {
+                    continue;
+                }
+                let predicted = (centre(&pose_raymap, i) - centre(&pose_raymap, j)).norm();
+                if sample.frames[i].timestep == sample.frames[j].timestep {
+                    within_time.push(predicted / target);
+                } else {
+                    across_time.push(predicted / target);
+                }
+            }
+        }
+        for k in 0..frames {
             let rig_target = vector(&sample.rig_centres, k);
             let pose_target = vector(&sample.pose_centres, k);
             if rig_target.norm() > 0.01 {
@@ -70,6 +97,13 @@ fn main() -> anyhow::Result<()> {
         median(pose).unwrap_or(f64::NAN),
         median(rig).unwrap_or(f64::NAN),
         median(points).unwrap_or(f64::NAN)
+    );
+    println!(
+        "median predicted / target distance between pose-raymap centres: frames of different timesteps {:.2} ({} pairs), of one timestep {:.2} ({} pairs)",
+        median(across_time.iter().copied()).unwrap_or(f64::NAN),
+        across_time.len(),
+        median(within_time.iter().copied()).unwrap_or(f64::NAN),
+        within_time.len()
     );
     Ok(())
 }
