@@ -12,7 +12,7 @@ use rig3r::synth::{RigPreset, SynthConfig, TrajectoryKind};
     name = "rig3r",
     version,
     about = "Rig3R multi-camera reconstruction for MCAP drive logs",
-    after_help = "Examples:\n  rig3r inspect sample-logs/5cam-15s.mcap\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --random-weights\n  rig3r synth --rig 5cam --seed 1 --duration 15 -o drive.mcap\n  rig3r bench demux sample-logs/5cam-15s.mcap"
+    after_help = "Examples:\n  rig3r inspect sample-logs/5cam-15s.mcap\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r synth --rig 5cam --seed 1 --duration 15 -o drive.mcap\n  rig3r eval --held-out heldout/\n  rig3r bench demux sample-logs/5cam-15s.mcap"
 )]
 struct Cli {
     #[command(subcommand)]
@@ -83,7 +83,7 @@ enum Command {
     },
     /// Run Rig3R over a drive log and write poses, pointmaps and the rig calibration as MCAP.
     #[command(
-        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --random-weights --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n  rig3r process drive.mcap -o out.mcap --confidence 25%   # keep each frame's most confident 75% of points\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
+        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none   # discover the rig; the model gets no calibration\n  rig3r process drive.mcap -o out.mcap --random-weights  # check the plumbing without a model\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n  rig3r process drive.mcap -o out.mcap --confidence 25%   # keep each frame's most confident 75% of points\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
     )]
     Process {
         log: PathBuf,
@@ -348,9 +348,23 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     if let Err(error) = run(Cli::parse()) {
-        eprintln!("error: {error:#}");
+        eprintln!("error: {}", error_chain(&error));
         std::process::exit(1);
     }
+}
+
+/// The error and its causes, leaving out each cause whose message the text so far already
+/// holds: the library's errors repeat their source's message in their own.
+fn error_chain(error: &anyhow::Error) -> String {
+    let mut text = error.to_string();
+    for cause in error.chain().skip(1) {
+        let message = cause.to_string();
+        if !text.contains(&message) {
+            text.push_str(": ");
+            text.push_str(&message);
+        }
+    }
+    text
 }
 
 fn run(cli: Cli) -> Result<()> {

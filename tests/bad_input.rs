@@ -251,39 +251,100 @@ fn model_dir_with_a_bad_discovery_config_is_a_clear_error() {
 fn a_missing_model_is_reported_before_the_log_is_read() {
     let dir = tempfile::tempdir().unwrap();
     let missing_model = dir.path().join("no-such-model");
-    // Runs rig3r with `args` and `--model <missing>`; it must fail and name the model.
-    let model_error = |args: &[&std::ffi::OsStr]| {
+    // A model directory whose weights are not a safetensors file.
+    let corrupt_model = dir.path().join("corrupt-model");
+    std::fs::create_dir(&corrupt_model).unwrap();
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    std::fs::copy(
+        shipped.join("config.json"),
+        corrupt_model.join("config.json"),
+    )
+    .unwrap();
+    std::fs::write(corrupt_model.join("model.safetensors"), b"not weights").unwrap();
+    // Runs rig3r with `args` and `--model <model>`; it must fail, name the model and say `why`.
+    let model_error = |model: &std::path::Path, why: &str, args: &[&std::ffi::OsStr]| {
         let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
             .args(args)
             .arg("--model")
-            .arg(&missing_model)
+            .arg(model)
             .output()
             .unwrap();
         assert!(!output.status.success());
         let stderr = String::from_utf8_lossy(&output.stderr).to_string();
+        let name = model.file_name().unwrap().to_string_lossy();
         assert!(
-            stderr.contains("no model at")
-                && stderr.contains("no-such-model")
-                && !stderr.contains("panicked"),
+            stderr.contains(why) && stderr.contains(name.as_ref()) && !stderr.contains("panicked"),
             "{stderr}"
         );
         stderr
     };
     // The log does not exist either: the model error comes first, so nothing was read.
     let out = dir.path().join("out.mcap");
-    let stderr = model_error(&[
+    let process = [
         "process".as_ref(),
         "/nonexistent/drive.mcap".as_ref(),
         "-o".as_ref(),
         out.as_os_str(),
-    ]);
-    assert!(!stderr.contains("drive.mcap"), "{stderr}");
+    ];
+    for (model, why) in [(&missing_model, "no model at"), (&corrupt_model, "loading")] {
+        let stderr = model_error(model, why, &process);
+        assert!(!stderr.contains("drive.mcap"), "{stderr}");
 
-    // eval checks the model before it synthesizes a missing held-out set.
-    let held_out = dir.path().join("held-out");
-    model_error(&["eval".as_ref(), "--held-out".as_ref(), held_out.as_os_str()]);
-    assert!(
-        !held_out.exists(),
-        "the held-out set was synthesized before the model check"
-    );
+        // eval loads the model before it synthesizes a missing held-out set.
+        let held_out = dir.path().join("held-out");
+        model_error(
+            model,
+            why,
+            &["eval".as_ref(), "--held-out".as_ref(), held_out.as_os_str()],
+        );
+        assert!(
+            !held_out.exists(),
+            "the held-out set was synthesized before the model check"
+        );
+    }
+}
+
+#[test]
+fn an_error_says_each_cause_once() {
+    let dir = tempfile::tempdir().unwrap();
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"junk").unwrap();
+    let cases: [(Vec<&std::ffi::OsStr>, &str); 3] = [
+        (
+            vec!["process".as_ref(), "/nonexistent/drive.mcap".as_ref()],
+            "No such file",
+        ),
+        (
+            vec!["process".as_ref(), junk.as_os_str()],
+            "not a readable MCAP file",
+        ),
+        (
+            vec![
+                "synth".as_ref(),
+                "--rig".as_ref(),
+                "mono".as_ref(),
+                "--duration".as_ref(),
+                "0.2".as_ref(),
+            ],
+            "No such file",
+        ),
+    ];
+    let inside = dir.path().join("out.mcap");
+    for (args, cause) in cases {
+        // synth's output directory does not exist.
+        let out = if args[0] == "synth" {
+            Path::new("/nonexistent/dir/out.mcap")
+        } else {
+            inside.as_path()
+        };
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+            .args(&args)
+            .arg("-o")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(!output.status.success());
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert_eq!(stderr.matches(cause).count(), 1, "{args:?}: {stderr}");
+    }
 }

@@ -100,7 +100,8 @@ pub enum PredictorChoice {
 
 impl PredictorChoice {
     /// Fails at once on a model directory that cannot load, before the held-out set
-    /// is synthesized and the logs are read (the weights themselves load later).
+    /// is synthesized and the logs are read. It loads each model once and drops it:
+    /// `evaluate` loads them again (8.9 MB of weights each), so that it stays one call.
     pub fn check(&self) -> Result<(), EvalError> {
         let dirs = match self {
             PredictorChoice::DefaultModel => vec![
@@ -111,7 +112,7 @@ impl PredictorChoice {
             PredictorChoice::RandomWeights | PredictorChoice::GroundTruth => Vec::new(),
         };
         for dir in dirs {
-            LoadedModel::check_dir(&dir)?;
+            LoadedModel::load_dir(&dir, &candle_core::Device::Cpu)?;
         }
         Ok(())
     }

@@ -51,9 +51,8 @@ impl LoadedModel {
         })
     }
 
-    /// The cheap part of [`LoadedModel::load_dir`], for a clear error before long work:
-    /// the directory holds a model config, and its discovery clustering (returned) is valid.
-    pub fn check_dir(dir: &Path) -> Result<crate::discovery::DiscoveryConfig, PipelineError> {
+    /// The directory holds a model config, and its discovery clustering (returned) is valid.
+    fn check_dir(dir: &Path) -> Result<crate::discovery::DiscoveryConfig, PipelineError> {
         if !dir.join(crate::model::CONFIG_FILE).exists() {
             return Err(PipelineError::Model(format!(
                 "no model at {} (a model directory holds config.json and model.safetensors): pass --model DIR, or --random-weights to check the plumbing",
