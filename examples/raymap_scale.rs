@@ -1,10 +1,11 @@
-//! How long a model's predicted translations are against the targets, on 12
-//! training-distribution 24-frame samples with every metadata field kept, or
-//! with none (`none`), and how far apart it puts the frames of different
-//! timesteps and of one timestep against the targets (the model cards'
-//! ego-motion diagnosis):
+//! How long a model's predicted translations are against the targets, on
+//! training-distribution 24-frame samples (12 unless a count is given) with
+//! every metadata field kept, or with none (`none`), how far apart it puts
+//! the frames of different timesteps and of one timestep against the
+//! targets, and the ego gains that divide its shrink of the ego motion out
+//! (the model cards' ego-motion diagnosis, and their `ego_gain.json`):
 //!   cargo run --release --example raymap_scale -- models/default
-//!   cargo run --release --example raymap_scale -- models/metadata-free none
+//!   cargo run --release --example raymap_scale -- models/metadata-free none 48
 use nalgebra::Vector3;
 use rig3r::model::Rig3r;
 use rig3r::train::config::SynthSampleConfig;
@@ -14,11 +15,17 @@ use rig3r::util::stats::median;
 fn main() -> anyhow::Result<()> {
     let dir = std::env::args()
         .nth(1)
-        .ok_or_else(|| anyhow::anyhow!("usage: raymap_scale MODEL_DIR [all|none]"))?;
+        .ok_or_else(|| anyhow::anyhow!("usage: raymap_scale MODEL_DIR [all|none] [SAMPLES]"))?;
     let metadata_dropout = match std::env::args().nth(2).as_deref() {
         None | Some("all") => 0.0,
         Some("none") => 1.0,
         Some(other) => anyhow::bail!("metadata is all or none, not {other}"),
+    };
+    let samples: u64 = match std::env::args().nth(3) {
+        None => 12,
+        Some(n) => n
+            .parse()
+            .map_err(|_| anyhow::anyhow!("SAMPLES is a count, not {n}"))?,
     };
     let device = candle_core::Device::Cpu;
     let model = Rig3r::load_dir(std::path::Path::new(&dir), &device)?;
@@ -34,7 +41,7 @@ fn main() -> anyhow::Result<()> {
     // Distances between predicted centres over the targets', for frame pairs
     // of different timesteps (ego motion) and of one timestep (the rig).
     let (mut across_time, mut within_time) = (Vec::new(), Vec::new());
-    for step in 0..12u64 {
+    for step in 0..samples {
         let sample = source.sample(77, 500_000 + step, 0)?;
         let prediction = model.forward(&sample.to_input(&device)?)?;
         let pixels = sample.height * sample.width;
@@ -92,18 +99,24 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
+    let [pose, rig, points, across, within] =
+        [pose, rig, points, across_time.clone(), within_time.clone()]
+            .map(|ratios| median(ratios).unwrap_or(f64::NAN));
     println!(
-        "median |predicted| / |target| over 12 samples: pose-raymap centres {:.2}, rig-raymap centres {:.2}, points {:.2}",
-        median(pose).unwrap_or(f64::NAN),
-        median(rig).unwrap_or(f64::NAN),
-        median(points).unwrap_or(f64::NAN)
+        "median |predicted| / |target| over {samples} samples: pose-raymap centres {pose:.2}, rig-raymap centres {rig:.2}, points {points:.2}"
     );
     println!(
-        "median predicted / target distance between pose-raymap centres: frames of different timesteps {:.2} ({} pairs), of one timestep {:.2} ({} pairs)",
-        median(across_time.iter().copied()).unwrap_or(f64::NAN),
+        "median predicted / target distance between pose-raymap centres: frames of different timesteps {across:.2} ({} pairs), of one timestep {within:.2} ({} pairs)",
         across_time.len(),
-        median(within_time.iter().copied()).unwrap_or(f64::NAN),
         within_time.len()
+    );
+    // A calibrated window is made metric by its rig-raymap baselines, so its
+    // ego motion comes out `across / rig` of the truth; a window placed from an
+    // estimated rig keeps the pose raymap's spread of one timestep.
+    println!(
+        "ego gains: calibrated {:.2} (rig-raymap centres over different-timestep distances), estimated {:.2} (one timestep's distances over different timesteps')",
+        rig / across,
+        within / across
     );
     Ok(())
 }

@@ -328,15 +328,21 @@ fn shipped_model_for(
     dir
 }
 
-/// A model directory for `process`, as a boxed predictor and its discovery clustering.
+/// A model directory for `process`, as a boxed predictor, its discovery clustering and its
+/// ego gain.
 fn load_model(
     dir: &Path,
 ) -> Result<(
     Box<dyn rig3r::pipeline::WindowPredictor>,
     rig3r::discovery::DiscoveryConfig,
+    rig3r::pipeline::EgoGain,
 )> {
     let loaded = rig3r::pipeline::LoadedModel::load_dir(dir, &candle_core::Device::Cpu)?;
-    Ok((Box::new(loaded.predictor), loaded.discovery))
+    Ok((
+        Box::new(loaded.predictor),
+        loaded.discovery,
+        loaded.ego_gain,
+    ))
 }
 
 fn main() {
@@ -514,11 +520,12 @@ fn run(cli: Cli) -> Result<()> {
                     name: "small preset, random weights (seed 0)".into(),
                 })
             } else {
-                let (predictor, clustering) = match explicit_model {
+                let (predictor, clustering, ego_gain) = match explicit_model {
                     Some(loaded) => loaded,
                     None => load_model(&shipped_model_for(&scanned.reader.info, metadata))?,
                 };
                 model_discovery = Some(clustering);
+                options.ego_gain = ego_gain;
                 predictor
             };
             options.discovery = discovery.or(model_discovery).unwrap_or_default();

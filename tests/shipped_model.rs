@@ -37,7 +37,7 @@ fn check_card(model: &Path) {
     let log = held_out_log(dir.path(), card["log"].as_str().unwrap_or_default());
     let options = EvalOptions::new(vec![log], PredictorChoice::ModelDir(model.to_path_buf()));
     let report = evaluate(&options, |_| {}).unwrap();
-    for key in ["none", "all", "all-raw"] {
+    for key in ["none", "none-rigid", "all", "all-raw"] {
         let measured = report
             .pose_row(key)
             .and_then(|r| r.metrics.as_ref())

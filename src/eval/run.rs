@@ -713,6 +713,7 @@ impl Predictors {
                         name: "small preset, random weights (seed 0)".into(),
                     },
                     discovery: DiscoveryConfig::default(),
+                    ego_gain: Default::default(),
                 })
             }
             PredictorChoice::ModelDir(dir) => only(LoadedModel::load_dir(dir, &device)?),
@@ -823,6 +824,10 @@ pub fn evaluate(
             }
             let first_pose_run = role.pose && label == "none";
             let setting_discovery = discovery_for(&mut predictors, selection);
+            let ego_gain = predictors
+                .for_selection(selection)
+                .map(|model| model.ego_gain.clone())
+                .unwrap_or_default();
             let mut gt_predictor;
             let predictor: &mut dyn WindowPredictor = match predictors.for_selection(selection) {
                 Some(model) => &mut model.predictor,
@@ -844,6 +849,7 @@ pub fn evaluate(
                 window: options.window.clone(),
                 point_filter: crate::out::ConfidenceFilter::AtLeast(options.confidence_threshold),
                 rigid_rig,
+                ego_gain,
                 discovery: setting_discovery,
                 ..Default::default()
             };

@@ -36,8 +36,10 @@ const OUTLIER_MEDIAN_FACTOR: f64 = 3.0;
 /// Places each frame of the window from its timestep's fused rig pose and its
 /// channel's estimated mounting. Needs two timesteps and two channels that
 /// share one; a channel never seen beside the gauge channel keeps its own
-/// poses. Returns how many frames were placed.
-pub fn fuse_estimated_rig(frames: &mut [DecodedFrame]) -> usize {
+/// poses. `ego_gain` stretches the rig trajectory about the reference
+/// frame's timestep (1 leaves it; `EgoGain`). Returns how many frames were
+/// placed.
+pub fn fuse_estimated_rig(frames: &mut [DecodedFrame], ego_gain: f64) -> usize {
     let finite = |pose: &Isometry3<f64>| {
         pose.translation.vector.iter().all(|v| v.is_finite())
             && pose.rotation.coords.iter().all(|v| v.is_finite())
@@ -168,6 +170,21 @@ pub fn fuse_estimated_rig(frames: &mut [DecodedFrame]) -> usize {
         }
     }
 
+    // The reference frame (the window's first) keeps its place: the pointmap
+    // is predicted in its frame.
+    let anchor = frames
+        .first()
+        .and_then(|f| rig_position.get(&f.timestep))
+        .or(rig_position.values().next())
+        .copied();
+    if let Some(anchor) = anchor.filter(|_| ego_gain != 1.0) {
+        for position in rig_position.values_mut() {
+            *position = anchor + (*position - anchor) * ego_gain;
+        }
+        for v in velocity.values_mut() {
+            *v *= ego_gain;
+        }
+    }
     let skews: BTreeMap<(usize, usize), f64> = slots.keys().map(|key| (*key, skew(key))).collect();
     let mut placed = 0;
     for (&(timestep, camera), &index) in &slots {
@@ -385,7 +402,7 @@ mod tests {
             (rotation.to_degrees(), (squared / pairs).sqrt())
         };
         let (rotation_before, centre_before) = errors(&frames);
-        assert_eq!(fuse_estimated_rig(&mut frames), 20);
+        assert_eq!(fuse_estimated_rig(&mut frames, 1.0), 20);
         let (rotation_after, centre_after) = errors(&frames);
         assert!(rotation_before > 35.0, "{rotation_before}");
         // The turned frame is placed from its timestep's rig and its channel.
@@ -415,7 +432,7 @@ mod tests {
         for (f, exact) in frames.iter_mut().zip(&truth) {
             f.ref_from_cam = *exact;
         }
-        assert_eq!(fuse_estimated_rig(&mut frames), 20);
+        assert_eq!(fuse_estimated_rig(&mut frames, 1.0), 20);
         for (f, exact) in frames.iter().zip(&truth) {
             let error = exact.inverse() * f.ref_from_cam;
             assert!(error.translation.vector.norm() < 1e-9, "{error}");
@@ -444,7 +461,7 @@ mod tests {
                 truth.push(exact);
             }
         }
-        assert_eq!(fuse_estimated_rig(&mut frames), 12);
+        assert_eq!(fuse_estimated_rig(&mut frames, 1.0), 12);
         for (f, exact) in frames.iter().zip(&truth) {
             let error = exact.inverse() * f.ref_from_cam;
             assert!(error.translation.vector.norm() < 1e-6, "{error}");
@@ -453,22 +470,48 @@ mod tests {
     }
 
     #[test]
+    fn an_ego_gain_stretches_the_trajectory_about_the_reference_frame() {
+        let (mut frames, truth) = noisy_window();
+        for (f, exact) in frames.iter_mut().zip(&truth) {
+            f.ref_from_cam = *exact;
+        }
+        assert_eq!(fuse_estimated_rig(&mut frames, 2.0), 20);
+        // Camera 0 (mounted at the rig origin) of timestep 0 is the reference frame.
+        assert!(
+            (frames[0].ref_from_cam.translation.vector - truth[0].translation.vector).norm() < 1e-9
+        );
+        for t in 1..5 {
+            let stretched = frames[t * 4].ref_from_cam.translation.vector
+                - frames[0].ref_from_cam.translation.vector;
+            let exact = truth[t * 4].translation.vector - truth[0].translation.vector;
+            assert!((stretched - exact * 2.0).norm() < 1e-9, "{t}");
+            // The mounting does not stretch.
+            let mount = |poses: &[Isometry3<f64>]| poses[t * 4].inverse() * poses[t * 4 + 3];
+            let placed: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
+            assert!(
+                (mount(&placed).translation.vector - mount(&truth).translation.vector).norm()
+                    < 1e-9
+            );
+        }
+    }
+
+    #[test]
     fn one_channel_or_one_timestep_is_left_alone() {
         let (frames, _) = noisy_window();
         let mut one_channel: Vec<DecodedFrame> =
             frames.iter().filter(|f| f.camera == 1).cloned().collect();
-        assert_eq!(fuse_estimated_rig(&mut one_channel), 0);
+        assert_eq!(fuse_estimated_rig(&mut one_channel, 1.0), 0);
         let mut one_timestep: Vec<DecodedFrame> =
             frames.iter().filter(|f| f.timestep == 3).cloned().collect();
         let before: Vec<Isometry3<f64>> = one_timestep.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(fuse_estimated_rig(&mut one_timestep), 0);
+        assert_eq!(fuse_estimated_rig(&mut one_timestep, 1.0), 0);
         for (f, b) in one_timestep.iter().zip(&before) {
             assert_eq!(f.ref_from_cam, *b);
         }
         let mut with_nan = frames.clone();
         with_nan[0].ref_from_cam.translation.vector.x = f64::NAN;
         // The non-finite frame is neither fitted nor placed.
-        assert_eq!(fuse_estimated_rig(&mut with_nan), 19);
+        assert_eq!(fuse_estimated_rig(&mut with_nan, 1.0), 19);
         assert!(with_nan[0].ref_from_cam.translation.vector.x.is_nan());
     }
 }

@@ -7,6 +7,7 @@
 
 pub mod calibration;
 pub mod decode;
+pub mod ego_gain;
 pub mod estimated_rig;
 pub mod predict;
 pub mod rigid;
@@ -28,6 +29,7 @@ use crate::rig::{
 use crate::stitch::{PlacedFrame, Stitcher, WindowAlignment, WindowFramePose, WindowPoses};
 pub use calibration::{RigCalibration, RigCalibrationEstimator};
 pub use decode::{decode_window, DecodedFrame, WindowCameras};
+pub use ego_gain::EgoGain;
 pub use predict::{GroundTruthPredictor, LoadedModel, ModelPredictor, WindowPredictor};
 
 #[derive(Debug, thiserror::Error)]
@@ -64,6 +66,8 @@ pub struct ProcessOptions {
     pub model_name: String,
     /// Whether the cameras of each timestep are placed as one rigid body.
     pub rigid_rig: RigidRig,
+    /// How far the fused rig trajectory is stretched (the model directory's `ego_gain.json`).
+    pub ego_gain: EgoGain,
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
     pub discovery: DiscoveryConfig,
@@ -137,6 +141,8 @@ pub struct ProcessReport {
     /// Frame poses placed from a rig estimated from the window's own poses (no calibration
     /// given; counted as `rig_fused_frames` is).
     pub estimated_rig_frames: u64,
+    /// The stretch of the fused rig trajectories (`EgoGain`).
+    pub ego_gain: EgoGain,
     /// Whether poses and points are in metres (from the rig calibration) or up to scale.
     pub metric: bool,
     pub scale_note: String,
@@ -333,6 +339,7 @@ pub fn process_scanned_with_sink(
         // Without rig metadata the rig is discovered from the predicted rig raymaps.
         discovery: (!metadata.rig).then(|| RigDiscovery::new(options.discovery.clone())),
         rigid_rig: options.rigid_rig,
+        ego_gain: options.ego_gain.clone(),
         rig_fused_frames: 0,
         estimated_rig_frames: 0,
     };
@@ -426,6 +433,7 @@ pub fn process_scanned_with_sink(
         frames_posed: state.frames_posed,
         rig_fused_frames: state.rig_fused_frames,
         estimated_rig_frames: state.estimated_rig_frames,
+        ego_gain: options.ego_gain.clone(),
         metric,
         scale_note,
         alignment: state.alignment,
@@ -529,6 +537,14 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             "estimated_rig_frames".to_string(),
             report.estimated_rig_frames.to_string(),
         ),
+        (
+            "ego_gain_calibrated".to_string(),
+            report.ego_gain.calibrated.to_string(),
+        ),
+        (
+            "ego_gain_estimated".to_string(),
+            report.ego_gain.estimated.to_string(),
+        ),
         ("metric".to_string(), report.metric.to_string()),
         ("scale_note".to_string(), report.scale_note.clone()),
         ("sync".to_string(), report.sync.join("; ")),
@@ -556,6 +572,7 @@ struct RunState {
     assumed_intrinsics: usize,
     discovery: Option<RigDiscovery>,
     rigid_rig: RigidRig,
+    ego_gain: EgoGain,
     /// Frames placed from a fused rig pose.
     rig_fused_frames: u64,
     /// Frames placed from an estimated rig (no calibration).
@@ -584,11 +601,12 @@ impl RunState {
         let clock = Instant::now();
         let mut cameras = decode_window(window, &predictions, rig)?;
         if self.rigid_rig != RigidRig::Off {
-            let fused = rigid::fuse_rig_timesteps(&mut cameras, window);
+            let fused = rigid::fuse_rig_timesteps(&mut cameras, window, self.ego_gain.calibrated);
             self.rig_fused_frames += fused as u64;
             if fused == 0 && self.rigid_rig == RigidRig::Estimated {
                 self.estimated_rig_frames +=
-                    estimated_rig::fuse_estimated_rig(&mut cameras.frames) as u64;
+                    estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated)
+                        as u64;
             }
         }
         times.decode_s += clock.elapsed().as_secs_f64();

@@ -27,11 +27,13 @@ pub struct ModelPredictor {
     pub name: String,
 }
 
-/// A model directory loaded: the network and the rig discovery clustering
-/// tuned for it (the directory's `discovery.json`, else the defaults).
+/// A model directory loaded: the network, the rig discovery clustering
+/// tuned for it (the directory's `discovery.json`, else the defaults) and its
+/// ego gain (`ego_gain.json`, else 1).
 pub struct LoadedModel {
     pub predictor: ModelPredictor,
     pub discovery: crate::discovery::DiscoveryConfig,
+    pub ego_gain: super::EgoGain,
 }
 
 impl LoadedModel {
@@ -40,6 +42,7 @@ impl LoadedModel {
         device: &candle_core::Device,
     ) -> Result<LoadedModel, PipelineError> {
         let discovery = Self::check_dir(dir)?;
+        let ego_gain = super::EgoGain::for_model_dir(dir).map_err(PipelineError::Model)?;
         let model = Rig3r::load_dir(dir, device)
             .map_err(|e| PipelineError::Model(format!("loading {}: {e}", dir.display())))?;
         Ok(LoadedModel {
@@ -48,6 +51,7 @@ impl LoadedModel {
                 name: dir.display().to_string(),
             },
             discovery,
+            ego_gain,
         })
     }
 

@@ -21,7 +21,11 @@ use super::decode::{DecodedFrame, WindowCameras};
 /// Only frames whose rig raymap the model was given and whose metric
 /// mounting is known take part, and only in a metric window (the mounting
 /// is in metres). Returns how many frames were re-placed.
-pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow) -> usize {
+///
+/// `ego_gain` stretches the fused rig trajectory about the reference frame's
+/// timestep (1 leaves it): a model's measured shrink of the ego motion
+/// (`EgoGain`).
+pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow, ego_gain: f64) -> usize {
     if !cameras.metric {
         return 0;
     }
@@ -31,7 +35,7 @@ pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow) -> us
         .filter(|f| f.metadata.rig_raymap.is_some())
         .filter_map(|f| Some(((f.timestep, f.camera), f.ref_from_cam_rig?)))
         .collect();
-    place_from_rig(&mut cameras.frames, &mounting)
+    place_from_rig(&mut cameras.frames, &mounting, ego_gain)
 }
 
 /// `fuse_rig_timesteps` on decoded frames, with each taking part frame's
@@ -46,6 +50,7 @@ pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow) -> us
 fn place_from_rig(
     frames: &mut [DecodedFrame],
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
+    ego_gain: f64,
 ) -> usize {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
     let mut timesteps: BTreeMap<usize, Vec<(usize, Isometry3<f64>)>> = BTreeMap::new();
@@ -105,7 +110,6 @@ fn place_from_rig(
     let velocities: Vec<(Vector3<f64>, Vector3<f64>)> = (0..groups.len())
         .map(|k| rig_velocity(&groups, k))
         .collect();
-    let mut placed = 0;
     for (group, (velocity, omega)) in groups.iter_mut().zip(velocities) {
         group.velocity = velocity;
         group.omega = omega;
@@ -126,6 +130,23 @@ fn place_from_rig(
         if let Some(position) = median_vector(&at_mean_time) {
             group.position = position;
         }
+    }
+    // The reference frame (the window's first) keeps its place: the pointmap
+    // is predicted in its frame.
+    let anchor = groups
+        .iter()
+        .find(|g| g.members.iter().any(|(index, _)| *index == 0))
+        .or(groups.first())
+        .map(|g| g.position);
+    if let Some(anchor) = anchor.filter(|_| ego_gain != 1.0) {
+        for group in &mut groups {
+            group.position = anchor + (group.position - anchor) * ego_gain;
+            group.velocity *= ego_gain;
+        }
+    }
+    let mut placed = 0;
+    for group in &groups {
+        let turn = |dt: f64| UnitQuaternion::from_scaled_axis(group.omega * dt);
         for ((index, rig_from_cam), (t, _)) in group.members.iter().zip(&group.estimates) {
             let dt = t - group.time;
             let ref_from_rig = Isometry3::from_parts(
@@ -280,7 +301,7 @@ mod tests {
         // A camera without mounting keeps its own estimate.
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
-        assert_eq!(place_from_rig(&mut frames, &mounting), 8);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 8);
         assert_eq!(frames[8].ref_from_cam, loner);
         for f in &frames[..8] {
             let expected = ref_from_rig[f.timestep] * rig_from_cam[f.camera];
@@ -301,6 +322,42 @@ mod tests {
         let calibrated = rig_from_cam[0].inverse() * rig_from_cam[1];
         assert!((relative.translation.vector - calibrated.translation.vector).norm() < 1e-12);
         assert!(relative.rotation.angle_to(&calibrated.rotation) < 1e-12);
+    }
+
+    #[test]
+    fn an_ego_gain_stretches_the_trajectory_about_the_reference_frame() {
+        let rig_from_cam = [Isometry3::identity(), pose(0.5, 1.2, 0.1, 0.0, 0.3, 1.5)];
+        let rig_at = |t: f64| pose(0.0, 0.0, 10.0 * t, 0.0, 0.1 * t, 0.0);
+        let mut frames = Vec::new();
+        let mut mounting = BTreeMap::new();
+        // Timestep 1 first: the reference frame need not be the earliest.
+        for timestep in [1, 0, 2] {
+            for (camera, mount) in rig_from_cam.iter().enumerate() {
+                let mut f = frame(timestep, camera, rig_at(timestep as f64 * 0.5) * mount);
+                f.timestamp_ns = timestep as u64 * 500_000_000;
+                frames.push(f);
+                mounting.insert((timestep, camera), *mount);
+            }
+        }
+        let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
+        assert_eq!(place_from_rig(&mut frames, &mounting, 2.0), 6);
+        let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
+            (a.translation.vector - b.translation.vector).norm()
+        };
+        // The reference frame and its timestep's mounting stay; every distance
+        // between timesteps doubles.
+        assert!(distance(&frames[0].ref_from_cam, &before[0]) < 1e-9);
+        assert!(
+            (distance(&frames[0].ref_from_cam, &frames[1].ref_from_cam)
+                - distance(&before[0], &before[1]))
+            .abs()
+                < 1e-9
+        );
+        for (i, j) in [(0, 2), (0, 4), (2, 4)] {
+            let ratio = distance(&frames[i].ref_from_cam, &frames[j].ref_from_cam)
+                / distance(&before[i], &before[j]);
+            assert!((ratio - 2.0).abs() < 1e-6, "{i}-{j}: {ratio}");
+        }
     }
 
     #[test]
@@ -325,7 +382,7 @@ mod tests {
             }
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(place_from_rig(&mut frames, &mounting), 12);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 12);
         for (f, expected) in frames.iter().zip(&truth) {
             let error = expected.inverse() * f.ref_from_cam;
             assert!(error.translation.vector.norm() < 1e-6, "{error}");
@@ -360,7 +417,7 @@ mod tests {
             ((0, 0), Isometry3::identity()),
             ((1, 0), Isometry3::identity()),
         ]);
-        assert_eq!(place_from_rig(&mut frames, &mounting), 0);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 0);
         assert_eq!(frames[0].ref_from_cam, own);
     }
 }
