@@ -310,30 +310,8 @@ fn fit_rig_rotations(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::Intrinsics;
+    use crate::pipeline::test_util::{frame, pose};
     use nalgebra::Point3;
-
-    fn frame(timestep: usize, camera: usize, ref_from_cam: Isometry3<f64>) -> DecodedFrame {
-        DecodedFrame {
-            camera,
-            timestep,
-            timestamp_ns: timestep as u64,
-            ref_from_cam,
-            intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
-            rig_from_cam: None,
-            rig_intrinsics: None,
-            points_cam: Vec::new(),
-            colors: Vec::new(),
-            confidence: Vec::new(),
-        }
-    }
-
-    fn pose(x: f64, y: f64, z: f64, roll: f64, pitch: f64, yaw: f64) -> Isometry3<f64> {
-        Isometry3::from_parts(
-            Translation3::new(x, y, z),
-            UnitQuaternion::from_euler_angles(roll, pitch, yaw),
-        )
-    }
 
     /// 4 cameras x 5 timesteps of a rig driving +z and turning; each frame's
     /// pose is off by a small error of its own (a deterministic pattern), and

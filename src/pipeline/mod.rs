@@ -11,6 +11,8 @@ pub mod ego_gain;
 pub mod estimated_rig;
 pub mod predict;
 pub mod rigid;
+#[cfg(test)]
+mod test_util;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
