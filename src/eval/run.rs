@@ -98,26 +98,6 @@ pub enum PredictorChoice {
     GroundTruth,
 }
 
-impl PredictorChoice {
-    /// Fails at once on a model directory that cannot load, before the held-out set
-    /// is synthesized and the logs are read. It loads each model once and drops it:
-    /// `evaluate` loads them again (8.9 MB of weights each), so that it stays one call.
-    pub fn check(&self) -> Result<(), EvalError> {
-        let dirs = match self {
-            PredictorChoice::DefaultModel => vec![
-                crate::model::default_model_dir(),
-                crate::model::shipped_model_dir(true),
-            ],
-            PredictorChoice::ModelDir(dir) => vec![dir.clone()],
-            PredictorChoice::RandomWeights | PredictorChoice::GroundTruth => Vec::new(),
-        };
-        for dir in dirs {
-            LoadedModel::load_dir(&dir, &candle_core::Device::Cpu)?;
-        }
-        Ok(())
-    }
-}
-
 /// What the held-out set and the evaluated logs are used for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct LogRole {
@@ -781,10 +761,19 @@ fn scratch_output(run: usize) -> PathBuf {
 /// per pipeline run.
 pub fn evaluate(
     options: &EvalOptions,
+    progress: impl FnMut(&str),
+) -> Result<EvalReport, EvalError> {
+    let predictors = Predictors::load(&options.predictor)?;
+    evaluate_loaded(options, predictors, progress)
+}
+
+/// [`evaluate`] with the models already loaded from `options.predictor`.
+fn evaluate_loaded(
+    options: &EvalOptions,
+    mut predictors: Predictors,
     mut progress: impl FnMut(&str),
 ) -> Result<EvalReport, EvalError> {
     let started = Instant::now();
-    let mut predictors = Predictors::load(&options.predictor)?;
     // The override, else the directory's of the model that runs the
     // metadata-none setting; `process_with_sink` validates it.
     let discovery_for = |predictors: &mut Predictors, selection| match (
@@ -1162,7 +1151,9 @@ pub fn run_cli(
     json: bool,
 ) -> Result<(), EvalError> {
     crate::model::tune_allocator();
-    predictor.check()?;
+    // Loaded first: a model that cannot load fails before the held-out set is
+    // synthesized and the logs are read.
+    let predictors = Predictors::load(&predictor)?;
     let every = LogRole {
         pose: true,
         discovery: true,
@@ -1187,7 +1178,7 @@ pub fn run_cli(
     let mut options = EvalOptions::new(all, predictor);
     options.confidence_threshold = confidence_threshold;
     options.discovery = discovery;
-    let report = evaluate(&options, |line| tracing::info!("{line}"))?;
+    let report = evaluate_loaded(&options, predictors, |line| tracing::info!("{line}"))?;
     if json {
         let text = serde_json::to_string_pretty(&report)
             .map_err(|e| EvalError::Input(format!("writing JSON: {e}")))?;
