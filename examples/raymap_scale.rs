@@ -99,16 +99,14 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    let [pose, rig, points, across, within] =
-        [pose, rig, points, across_time.clone(), within_time.clone()]
-            .map(|ratios| median(ratios).unwrap_or(f64::NAN));
+    let (across_pairs, within_pairs) = (across_time.len(), within_time.len());
+    let [pose, rig, points, across, within] = [pose, rig, points, across_time, within_time]
+        .map(|ratios| median(ratios).unwrap_or(f64::NAN));
     println!(
         "median |predicted| / |target| over {samples} samples: pose-raymap centres {pose:.2}, rig-raymap centres {rig:.2}, points {points:.2}"
     );
     println!(
-        "median predicted / target distance between pose-raymap centres: frames of different timesteps {across:.2} ({} pairs), of one timestep {within:.2} ({} pairs)",
-        across_time.len(),
-        within_time.len()
+        "median predicted / target distance between pose-raymap centres: frames of different timesteps {across:.2} ({across_pairs} pairs), of one timestep {within:.2} ({within_pairs} pairs)"
     );
     // A calibrated window is made metric by its rig-raymap baselines, so its
     // ego motion comes out `across / rig` of the truth; a window placed from an

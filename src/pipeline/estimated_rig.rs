@@ -310,7 +310,7 @@ fn fit_rig_rotations(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::test_util::{frame, pose};
+    use crate::pipeline::test_util::{assert_poses_near, frame, pose};
     use nalgebra::Point3;
 
     /// 4 cameras x 5 timesteps of a rig driving +z and turning; each frame's
@@ -352,6 +352,15 @@ mod tests {
                 frames.push(frame(t, k, exact * error));
                 truth.push(exact);
             }
+        }
+        (frames, truth)
+    }
+
+    /// `noisy_window` with every frame at its true pose.
+    fn exact_window() -> (Vec<DecodedFrame>, Vec<Isometry3<f64>>) {
+        let (mut frames, truth) = noisy_window();
+        for (f, exact) in frames.iter_mut().zip(&truth) {
+            f.ref_from_cam = *exact;
         }
         (frames, truth)
     }
@@ -406,16 +415,9 @@ mod tests {
 
     #[test]
     fn exact_poses_stay_exact() {
-        let (mut frames, truth) = noisy_window();
-        for (f, exact) in frames.iter_mut().zip(&truth) {
-            f.ref_from_cam = *exact;
-        }
+        let (mut frames, truth) = exact_window();
         assert_eq!(fuse_estimated_rig(&mut frames, 1.0), 20);
-        for (f, exact) in frames.iter().zip(&truth) {
-            let error = exact.inverse() * f.ref_from_cam;
-            assert!(error.translation.vector.norm() < 1e-9, "{error}");
-            assert!(error.rotation.angle() < 1e-9);
-        }
+        assert_poses_near(&frames, &truth, 1e-9, 1e-9);
     }
 
     #[test]
@@ -440,19 +442,12 @@ mod tests {
             }
         }
         assert_eq!(fuse_estimated_rig(&mut frames, 1.0), 12);
-        for (f, exact) in frames.iter().zip(&truth) {
-            let error = exact.inverse() * f.ref_from_cam;
-            assert!(error.translation.vector.norm() < 1e-6, "{error}");
-            assert!(error.rotation.angle() < 1e-9);
-        }
+        assert_poses_near(&frames, &truth, 1e-6, 1e-9);
     }
 
     #[test]
     fn an_ego_gain_stretches_the_trajectory_about_the_reference_frame() {
-        let (mut frames, truth) = noisy_window();
-        for (f, exact) in frames.iter_mut().zip(&truth) {
-            f.ref_from_cam = *exact;
-        }
+        let (mut frames, truth) = exact_window();
         assert_eq!(fuse_estimated_rig(&mut frames, 2.0), 20);
         // Camera 0 (mounted at the rig origin) of timestep 0 is the reference frame.
         assert!(

@@ -242,7 +242,7 @@ pub(super) fn median_vector(values: &[Vector3<f64>]) -> Option<Vector3<f64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::pipeline::test_util::{frame, pose};
+    use crate::pipeline::test_util::{assert_poses_near, frame, pose};
 
     #[test]
     fn cameras_of_a_timestep_keep_the_calibrated_mounting_and_average_the_rig_pose() {
@@ -361,11 +361,7 @@ mod tests {
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 12);
-        for (f, expected) in frames.iter().zip(&truth) {
-            let error = expected.inverse() * f.ref_from_cam;
-            assert!(error.translation.vector.norm() < 1e-6, "{error}");
-            assert!(error.rotation.angle() < 1e-9);
-        }
+        assert_poses_near(&frames, &truth, 1e-6, 1e-9);
     }
 
     #[test]

@@ -28,3 +28,19 @@ pub(crate) fn pose(x: f64, y: f64, z: f64, roll: f64, pitch: f64, yaw: f64) -> I
         UnitQuaternion::from_euler_angles(roll, pitch, yaw),
     )
 }
+
+/// Each frame's pose is within `translation` (window units) and `rotation`
+/// (radians) of the pose beside it in `truth`.
+pub(crate) fn assert_poses_near(
+    frames: &[DecodedFrame],
+    truth: &[Isometry3<f64>],
+    translation: f64,
+    rotation: f64,
+) {
+    assert_eq!(frames.len(), truth.len());
+    for (f, expected) in frames.iter().zip(truth) {
+        let error = expected.inverse() * f.ref_from_cam;
+        assert!(error.translation.vector.norm() < translation, "{error}");
+        assert!(error.rotation.angle() < rotation, "{error}");
+    }
+}
