@@ -97,7 +97,7 @@ enum Command {
         random_weights: bool,
         /// Replace the model by the log's ground-truth raymaps (a test double that checks the
         /// pipeline around the model; needs ground-truth poses in the log).
-        #[arg(long, hide = true, conflicts_with_all = ["model", "random_weights"])]
+        #[arg(long, conflicts_with_all = ["model", "random_weights"])]
         ground_truth_raymaps: bool,
         /// Metadata the model gets: all, none, or a list of cam,time,rig (default: all when the
         /// log has calibration and extrinsics, none otherwise).
@@ -125,7 +125,7 @@ enum Command {
         #[arg(long)]
         no_rigid_rig: bool,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
-        /// focal_tolerance, threshold, min_rig_scale), instead of the model directory's
+        /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
         /// discovery.json or the defaults.
         #[arg(long, value_name = "FILE")]
         discovery: Option<PathBuf>,
@@ -161,7 +161,7 @@ enum Command {
         #[arg(long, default_value_t = rig3r::eval::run::EVAL_CONFIDENCE_THRESHOLD)]
         confidence: f32,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
-        /// focal_tolerance, threshold, min_rig_scale), instead of the model directory's
+        /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
         /// discovery.json or the defaults.
         #[arg(long, value_name = "FILE")]
         discovery: Option<PathBuf>,
@@ -170,11 +170,14 @@ enum Command {
         json: bool,
     },
     /// Benchmarks that print figures and ratios measured in one run.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_help = "Examples:\n  rig3r bench model\n  rig3r bench kernels --repeat 30\n  rig3r bench demux sample-logs/5cam-15s.mcap\n  rig3r bench train"
+    )]
     Bench(BenchCommand),
     /// Train Rig3R on synthetic rig windows rendered on the fly (paper §3.4 losses).
     #[command(
-        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/ft --resume models/default/checkpoint --train-config ft.json --steps 8000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv (per step: lr, loss terms, gradient\nnorm, seconds, frames and how many samples kept camera id, time, rig raymap), OUT/loss.png\nand OUT/model/ (config.json + model.safetensors, for `rig3r process --model`). Scene seeds\n1000.. are trained on; 0..100 are held out for evaluation."
+        after_help = "Examples:\n  rig3r train --out runs/small --steps 20000\n  rig3r train --out runs/small --resume runs/small --steps 40000\n  rig3r train --out runs/ft --resume models/default/checkpoint --train-config ft.json --steps 8000\n  rig3r train --out runs/mixed --steps 20000 --log drive1.mcap --log drive2.mcap --log-fraction 0.3\n\nWrites OUT/checkpoint-*/ (exact resume), OUT/loss.csv (per step: lr, loss terms, gradient\nnorm, seconds, frames and how many samples kept camera id, time, rig raymap), OUT/loss.png\nand OUT/model/ (config.json + model.safetensors, for `rig3r process --model`). Scene seeds\n1000.. are trained on; 0..100 are reserved for evaluation (the held-out set uses 0..12)."
     )]
     Train {
         /// Run directory.
@@ -346,6 +349,13 @@ fn load_model(
 }
 
 fn main() {
+    // `rig3r inspect LOG | head` ends quietly, as other Unix tools do, instead of panicking
+    // in println! on the closed pipe (Rust ignores SIGPIPE by default).
+    #[cfg(unix)]
+    // SAFETY: first thing in main, before any other thread exists; SIG_DFL is a valid action.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
@@ -357,6 +367,17 @@ fn main() {
         eprintln!("error: {}", error_chain(&error));
         std::process::exit(1);
     }
+}
+
+/// Writes the run report into the temporary file reserved before the run and renames it into place.
+fn write_report(
+    (file, mut writer): (rig3r::util::atomic_file::AtomicFile, std::io::BufWriter<std::fs::File>),
+    json: &str,
+) -> std::io::Result<()> {
+    use std::io::Write;
+    writer.write_all(json.as_bytes())?;
+    writer.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+    file.commit()
 }
 
 /// The error and its causes, leaving out each cause whose message the text so far already
@@ -452,6 +473,26 @@ fn run(cli: Cli) -> Result<()> {
         } => {
             let discovery = discovery
                 .map(|path| rig3r::discovery::DiscoveryConfig::from_file(&path))
+                .transpose()?;
+            // Refused before the run, not after it: no output may replace the log or another output.
+            let mut named: Vec<(&str, &Path)> = vec![("the log", &log), ("-o", &output)];
+            named.extend(report.as_deref().map(|p| ("--report", p)));
+            named.extend(rrd.as_deref().map(|p| ("--rrd", p)));
+            for (k, (flag, path)) in named.iter().enumerate().skip(1) {
+                if let Some((other, _)) = named[..k]
+                    .iter()
+                    .find(|(_, earlier)| rig3r::util::atomic_file::same_file(path, earlier))
+                {
+                    bail!("{flag} {} is also {other}; refusing to overwrite it", path.display());
+                }
+            }
+            // Created now, so an unwritable report path fails before the run, not after it.
+            let report_file = report
+                .as_deref()
+                .map(|path| {
+                    rig3r::util::atomic_file::AtomicFile::create(path, &[&log, &output])
+                        .with_context(|| format!("the report {}", path.display()))
+                })
                 .transpose()?;
             #[cfg(not(feature = "rerun"))]
             if rrd.is_some() {
@@ -577,8 +618,8 @@ fn run(cli: Cli) -> Result<()> {
             for warning in &run.warnings {
                 tracing::warn!("{warning}");
             }
-            if let Some(path) = &report {
-                std::fs::write(path, serde_json::to_string_pretty(&run)?)
+            if let (Some(path), Some(file)) = (&report, report_file) {
+                write_report(file, &serde_json::to_string_pretty(&run)?)
                     .with_context(|| format!("writing the report {}", path.display()))?;
             }
             println!(

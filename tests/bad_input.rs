@@ -348,3 +348,123 @@ fn an_error_says_each_cause_once() {
         assert_eq!(stderr.matches(cause).count(), 1, "{args:?}: {stderr}");
     }
 }
+
+#[test]
+fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
+    let binary = env!("CARGO_BIN_EXE_rig3r");
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("drive.mcap");
+    write_log(&log, WireEncoding::Protobuf, &[jpeg(32, 24, 1), jpeg(32, 24, 2)], None);
+    let before = std::fs::read(&log).unwrap();
+    let out = dir.path().join("out.mcap");
+    let dotted_out = dir.path().join(".").join("out.mcap");
+    let cases: [(&[&std::ffi::OsStr], &str); 3] = [
+        (&[out.as_os_str(), "--report".as_ref(), log.as_os_str()], "--report"),
+        (&[out.as_os_str(), "--report".as_ref(), dotted_out.as_os_str()], "--report"),
+        (&[out.as_os_str(), "--rrd".as_ref(), log.as_os_str()], "--rrd"),
+    ];
+    for (args, flag) in cases {
+        let output = std::process::Command::new(binary)
+            .args(["process", "--random-weights"])
+            .arg(&log)
+            .arg("-o")
+            .args(args)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?}: {stderr}");
+        assert!(
+            stderr.contains(flag) && stderr.contains("refusing to overwrite") && !stderr.contains("panicked"),
+            "{args:?}: {stderr}"
+        );
+        assert_eq!(std::fs::read(&log).unwrap(), before, "{args:?}: the log changed");
+        assert!(!out.exists(), "{args:?}: an output was written");
+    }
+}
+
+#[test]
+fn two_channels_of_one_camera_get_distinct_names_and_a_warning() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("twins.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut writer = TypedWriter::new(file, WireEncoding::Protobuf).unwrap();
+    let topics = ["/camera/front/image_raw/compressed", "/camera/front/compressed"];
+    let channels: Vec<u16> = topics
+        .iter()
+        .map(|t| writer.channel(t, MessageType::CompressedImage).unwrap())
+        .collect();
+    for i in 0..3u64 {
+        for &channel in &channels {
+            let t = 1_000_000_000 + i * 100_000_000;
+            writer
+                .compressed_image(channel, t, "cam_front", "jpeg", &jpeg(32, 24, i as u8))
+                .unwrap();
+        }
+    }
+    writer.finish().unwrap();
+    let reader = LogReader::open(&path).unwrap();
+    let names: Vec<&str> = reader.info.cameras.iter().map(|c| c.name.as_str()).collect();
+    assert_eq!(names, ["front", "front_2"]);
+    assert!(
+        reader
+            .info
+            .warnings
+            .iter()
+            .any(|w| w.contains("share the frame_id 'cam_front'")),
+        "{:?}",
+        reader.info.warnings
+    );
+    // And the log processes: the output topics of the two cameras do not collide.
+    let out = dir.path().join("out.mcap");
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+        .args(["process", "--random-weights"])
+        .arg(&path)
+        .arg("-o")
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+}
+
+#[test]
+fn a_corrupt_record_length_is_damage_not_an_allocation() {
+    let binary = env!("CARGO_BIN_EXE_rig3r");
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("biglen.mcap");
+    let frames: Vec<Vec<u8>> = (0..4).map(|i| jpeg(32, 24, i)).collect();
+    write_log(&path, WireEncoding::Protobuf, &frames, Some("cam_front"));
+    let mut bytes = std::fs::read(&path).unwrap();
+    // Walk the records (opcode, u64 length, body) after the 8 magic bytes; give the last
+    // record before the data end (opcode 0x0F) a length of 2^62.
+    let mut at = 8;
+    let mut last = None;
+    while at + 9 <= bytes.len() && bytes[at] != 0x0F {
+        let length = u64::from_le_bytes(bytes[at + 1..at + 9].try_into().unwrap()) as usize;
+        last = Some(at);
+        at += 9 + length;
+    }
+    let last = last.expect("a record");
+    bytes[last + 1..last + 9].copy_from_slice(&(1u64 << 62).to_le_bytes());
+    std::fs::write(&path, &bytes).unwrap();
+    let output = std::process::Command::new(binary)
+        .arg("inspect")
+        .arg(&path)
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&output.stderr);
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    // Killed by an abort (no exit code) or a panic (101) is the defect.
+    assert!(
+        matches!(output.status.code(), Some(0 | 1)),
+        "{:?}: {stderr}",
+        output.status
+    );
+    assert!(
+        !stderr.contains("memory allocation") && !stderr.contains("panicked"),
+        "{stderr}"
+    );
+    assert!(
+        format!("{stdout}{stderr}").contains("exceeds limit"),
+        "{stdout}{stderr}"
+    );
+}

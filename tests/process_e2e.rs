@@ -242,6 +242,30 @@ fn random_model_end_to_end_poses_every_frame_and_copies_the_input() {
             "metadata {name} missing: {names:?}"
         );
     }
+    assert!(
+        !report.warnings.iter().any(|w| w.contains("earlier rig3r result")),
+        "{:?}",
+        report.warnings
+    );
+
+    // Processing the output again leaves the earlier results out, and the report says so.
+    let again = dir.path().join("again.mcap");
+    let report = process(
+        &output,
+        &again,
+        &mut predictor,
+        &ProcessOptions::default(),
+        |_, _| {},
+    )
+    .unwrap();
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.contains("/rig3r/tf") && w.contains("earlier rig3r result")),
+        "{:?}",
+        report.warnings
+    );
 }
 
 #[test]

@@ -178,6 +178,9 @@ fn intrinsics_from(
     if !(fx.is_finite() && fy.is_finite() && fx > 0.0 && fy > 0.0) {
         return Err(format!("focal lengths fx={fx}, fy={fy} are not positive"));
     }
+    if !(cx.is_finite() && cy.is_finite()) {
+        return Err(format!("principal point cx={cx}, cy={cy} is not finite"));
+    }
     if width == 0 || height == 0 {
         return Err(format!("image size {width}x{height} is empty"));
     }
@@ -244,37 +247,58 @@ fn from_foxglove(t: foxglove::messages::FrameTransform) -> Result<StampedTransfo
     })
 }
 
+/// The transforms of a message, and a reason for each one left out: one bad
+/// transform (say a zero quaternion on a lidar mount) must not take the
+/// camera mounts of the same `/tf_static` message with it.
 pub fn decode_transforms(
     schema_name: &str,
     enc: WireEncoding,
     bytes: &[u8],
-) -> Result<Vec<StampedTransform>, String> {
-    match enc {
+) -> Result<(Vec<StampedTransform>, Vec<String>), String> {
+    let mut rejected = Vec::new();
+    let mut keep = |parent: &str, child: &str, t: Result<StampedTransform, String>| match t {
+        Ok(t) => Some(t),
+        Err(why) => {
+            rejected.push(format!("transform {parent} -> {child} left out: {why}"));
+            None
+        }
+    };
+    let transforms = match enc {
         WireEncoding::Protobuf if schema_name == "foxglove.FrameTransform" => {
             let m = foxglove::messages::FrameTransform::decode(bytes).map_err(|e| e.to_string())?;
-            Ok(vec![from_foxglove(m)?])
+            vec![from_foxglove(m)?]
         }
         WireEncoding::Protobuf => {
             let m =
                 foxglove::messages::FrameTransforms::decode(bytes).map_err(|e| e.to_string())?;
-            m.transforms.into_iter().map(from_foxglove).collect()
+            m.transforms
+                .into_iter()
+                .filter_map(|t| {
+                    let (parent, child) = (t.parent_frame_id.clone(), t.child_frame_id.clone());
+                    keep(&parent, &child, from_foxglove(t))
+                })
+                .collect()
         }
         WireEncoding::Cdr => {
             let m: ros2::TfMessage = ros2::decode(bytes)?;
             m.transforms
                 .into_iter()
-                .map(|t| {
+                .filter_map(|t| {
                     let (tr, q) = (t.transform.translation, t.transform.rotation);
-                    Ok(StampedTransform {
+                    let pose = isometry([tr.x, tr.y, tr.z], [q.x, q.y, q.z, q.w]);
+                    let (parent, child) = (t.header.frame_id, t.child_frame_id);
+                    let decoded = pose.map(|parent_from_child| StampedTransform {
                         stamp_ns: t.header.stamp.to_ns(),
-                        parent_from_child: isometry([tr.x, tr.y, tr.z], [q.x, q.y, q.z, q.w])?,
-                        parent: t.header.frame_id,
-                        child: t.child_frame_id,
-                    })
+                        parent_from_child,
+                        parent: parent.clone(),
+                        child: child.clone(),
+                    });
+                    keep(&parent, &child, decoded)
                 })
                 .collect()
         }
-    }
+    };
+    Ok((transforms, rejected))
 }
 
 /// Read x, y, z as float32 from a packed point layout.
@@ -411,6 +435,53 @@ pub fn decode_image_header(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn one_bad_transform_leaves_the_others_of_its_message() {
+        let fg_transform = |child: &str, w: f64| foxglove::messages::FrameTransform {
+            timestamp: None,
+            parent_frame_id: "base_link".into(),
+            child_frame_id: child.into(),
+            translation: Some(foxglove::messages::Vector3 { x: 1.0, y: 0.0, z: 2.0 }),
+            rotation: Some(foxglove::messages::Quaternion { x: 0.0, y: 0.0, z: 0.0, w }),
+        };
+        let protobuf = foxglove::messages::FrameTransforms {
+            transforms: vec![fg_transform("cam_front", 1.0), fg_transform("lidar_top", 0.0)],
+        }
+        .encode_to_vec();
+        let ros_transform = |child: &str, w: f64| ros2::TransformStamped {
+            header: ros2::Header {
+                stamp: ros2::Time { sec: 1, nanosec: 0 },
+                frame_id: "base_link".into(),
+            },
+            child_frame_id: child.into(),
+            transform: ros2::Transform {
+                translation: ros2::Vector3 { x: 1.0, y: 0.0, z: 2.0 },
+                rotation: ros2::Quaternion { x: 0.0, y: 0.0, z: 0.0, w },
+            },
+        };
+        let cdr = ros2::encode(&ros2::TfMessage {
+            transforms: vec![ros_transform("cam_front", 1.0), ros_transform("lidar_top", 0.0)],
+        });
+        for (encoding, bytes) in [(WireEncoding::Protobuf, protobuf), (WireEncoding::Cdr, cdr)] {
+            let (kept, rejected) =
+                decode_transforms("foxglove.FrameTransforms", encoding, &bytes).unwrap();
+            assert_eq!(kept.len(), 1, "{encoding:?}");
+            assert_eq!(kept[0].child, "cam_front");
+            assert_eq!(rejected.len(), 1, "{encoding:?}");
+            assert!(rejected[0].contains("lidar_top"), "{rejected:?}");
+        }
+    }
+
+    #[test]
+    fn intrinsics_need_finite_values() {
+        let k = |cx: f64| [500.0, 0.0, cx, 0.0, 500.0, 240.0, 0.0, 0.0, 1.0];
+        assert!(intrinsics_from(640, 480, &k(320.0), "", &[]).is_ok());
+        for cx in [f64::NAN, f64::INFINITY] {
+            let err = intrinsics_from(640, 480, &k(cx), "", &[]).unwrap_err();
+            assert!(err.contains("principal point"), "{err}");
+        }
+    }
 
     #[test]
     fn header_only_decode_matches_full_decode() {

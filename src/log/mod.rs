@@ -27,7 +27,7 @@ use nalgebra::Isometry3;
 use rayon::prelude::*;
 use serde::Serialize;
 
-use crate::camera::Intrinsics;
+use crate::camera::{Distortion, Intrinsics};
 pub use messages::{ChannelKind, WireEncoding};
 use messages::{ImagePayload, StampedTransform};
 pub use transforms::{interpolate_pose, TimedPose, TransformTree};
@@ -42,7 +42,7 @@ pub enum LogError {
     },
     #[error("{path}: not a readable MCAP file: {detail}")]
     NotMcap { path: PathBuf, detail: String },
-    #[error("{path}: no camera channels (image channels seen: none; channels: {channels})")]
+    #[error("{path}: no camera channels (channels: {channels})")]
     NoCameras { path: PathBuf, channels: String },
 }
 
@@ -227,6 +227,16 @@ impl<R: Read> Read for CountingReader<R> {
 
 type Stream = mcap::io::MessageReader<CountingReader<BufReader<File>>>;
 
+/// The longest MCAP record (or decompressed chunk) the readers accept. A corrupt length
+/// field must give a damage warning, not an allocation of exabytes; real records of drive
+/// logs are megabytes.
+pub const RECORD_LENGTH_LIMIT: usize = 1 << 31;
+
+/// Reader options for every linear read of an input log.
+pub fn linear_reader_options() -> mcap::sans_io::LinearReaderOptions {
+    mcap::sans_io::LinearReaderOptions::default().with_record_length_limit(RECORD_LENGTH_LIMIT)
+}
+
 fn open_stream(path: &Path) -> Result<(Stream, Arc<AtomicU64>), LogError> {
     let file = File::open(path).map_err(|source| LogError::Io {
         path: path.into(),
@@ -237,7 +247,10 @@ fn open_stream(path: &Path) -> Result<(Stream, Arc<AtomicU64>), LogError> {
         inner: BufReader::with_capacity(1 << 20, file),
         count: count.clone(),
     };
-    Ok((mcap::io::MessageReader::new(reader), count))
+    Ok((
+        mcap::io::MessageReader::new_with_options(reader, linear_reader_options()),
+        count,
+    ))
 }
 
 /// Short camera name from an image topic: drop generic path parts.
@@ -341,24 +354,41 @@ impl LogReader {
                 .channels
                 .iter()
                 .map(|c| {
-                    format!(
-                        "{} [{}]",
-                        c.topic,
-                        if c.schema_name.is_empty() {
-                            "no schema"
-                        } else {
-                            &c.schema_name
-                        }
-                    )
+                    let schema = if c.schema_name.is_empty() {
+                        "no schema"
+                    } else {
+                        &c.schema_name
+                    };
+                    // Say why an image channel gave no camera.
+                    let image_schema = matches!(
+                        messages::classify("protobuf", &c.schema_name).0,
+                        ChannelKind::CompressedImage | ChannelKind::RawImage
+                    );
+                    let why = match (image_schema, c.wire) {
+                        (true, None) => format!(
+                            ": its message encoding '{}' is not read (protobuf and cdr are)",
+                            c.message_encoding
+                        ),
+                        (true, Some(_)) if c.message_count == 0 => ": no messages".to_string(),
+                        (true, Some(_)) => ": none of its messages could be decoded".to_string(),
+                        (false, _) => String::new(),
+                    };
+                    format!("{} [{schema}]{why}", c.topic)
                 })
                 .collect();
+            let mut channels = if channels.is_empty() {
+                "none".to_string()
+            } else {
+                channels.join(", ")
+            };
+            // The scan's warnings (a damaged tail, undecodable messages) belong with the error.
+            for warning in &self.info.warnings {
+                channels.push_str("; ");
+                channels.push_str(warning);
+            }
             return Err(LogError::NoCameras {
                 path: self.info.path.clone(),
-                channels: if channels.is_empty() {
-                    "none".into()
-                } else {
-                    channels.join(", ")
-                },
+                channels,
             });
         }
         Ok(())
@@ -510,7 +540,8 @@ impl ScanState {
                 })
             }
             ChannelKind::Transforms => {
-                messages::decode_transforms(&schema_name, wire, &message.data).map(|list| {
+                messages::decode_transforms(&schema_name, wire, &message.data).and_then(
+                    |(list, rejected)| {
                     let on_static = is_static_topic(&channel.topic);
                     for t in list {
                         let t = StampedTransform {
@@ -523,7 +554,16 @@ impl ScanState {
                         };
                         self.transforms.add(t, on_static);
                     }
-                })
+                    // The rest of the message is used; the channel's warning names what was not.
+                    match rejected.first() {
+                        Some(first) if rejected.len() > 1 => {
+                            Err(format!("{first} (and {} more)", rejected.len() - 1))
+                        }
+                        Some(first) => Err(first.clone()),
+                        None => Ok(()),
+                    }
+                },
+                )
             }
             ChannelKind::PointCloud => {
                 messages::decode_point_cloud(wire, &message.data).map(|cloud| {
@@ -556,8 +596,27 @@ impl ScanState {
 
     fn add_camera(&mut self, channel_id: u16, topic: &str, log_time: u64, payload: ImagePayload) {
         let (width, height) = pixels::peek_size(&payload).unwrap_or((0, 0));
+        // Names key the output topics, so each must be unique: `/cam/front/image_raw` and its
+        // `/compressed` twin both shorten to "front".
+        let base_name = camera_name(topic);
+        let mut name = base_name.clone();
+        let mut suffix = 1;
+        while self.cameras.iter().any(|c| c.name == name) {
+            suffix += 1;
+            name = format!("{base_name}_{suffix}");
+        }
+        if let Some(twin) = self
+            .cameras
+            .iter()
+            .find(|c| !payload.frame_id.is_empty() && c.frame_id == payload.frame_id)
+        {
+            self.warnings.push(format!(
+                "channels {} and {topic} share the frame_id '{}': they look like one camera, and both are used, as cameras {} and {name}",
+                twin.topic, payload.frame_id, twin.name
+            ));
+        }
         self.cameras.push(CameraStream {
-            name: camera_name(topic),
+            name,
             topic: topic.to_string(),
             frame_id: payload.frame_id.clone(),
             frame_count: 0,
@@ -615,6 +674,13 @@ impl ScanState {
                     self.warnings.push(format!(
                         "{}: channel {}: calibration on {topic} is for {}x{} but the images are {}x{}",
                         path.display(), camera.topic, intrinsics.width, intrinsics.height, camera.width, camera.height
+                    ));
+                }
+                if intrinsics.distortion != Distortion::None {
+                    let (model, coefficients) = intrinsics.distortion.to_model();
+                    self.warnings.push(format!(
+                        "{}: channel {}: the calibration on {topic} has lens distortion ({model} {coefficients:?}); rig3r treats every camera as a pinhole, so rays far from the image centre are off by what it would undistort",
+                        path.display(), camera.topic
                     ));
                 }
                 camera.intrinsics = Some(intrinsics.clone());

@@ -48,14 +48,21 @@ fn raw_to_rgb(
     if width == 0 || height == 0 {
         return Err(format!("raw image has an empty size {width}x{height}"));
     }
-    let row_bytes = width as usize * bytes_per_pixel;
+    // Checked: a corrupt size must give an error, not wrap past the length check.
+    let too_large = || format!("raw image size {width}x{height} is too large");
+    let row_bytes = (width as usize)
+        .checked_mul(bytes_per_pixel)
+        .ok_or_else(too_large)?;
     let step = if step == 0 { row_bytes } else { step as usize };
     if step < row_bytes {
         return Err(format!(
             "row step {step} is smaller than width x {bytes_per_pixel} bytes = {row_bytes}"
         ));
     }
-    let needed = step * (height as usize - 1) + row_bytes;
+    let needed = step
+        .checked_mul(height as usize - 1)
+        .and_then(|rows| rows.checked_add(row_bytes))
+        .ok_or_else(too_large)?;
     if data.len() < needed {
         return Err(format!(
             "raw {encoding} image {width}x{height} needs {needed} bytes, message has {}",
@@ -144,6 +151,18 @@ mod tests {
         assert!(decode_rgb(&raw("yuv422", 1, 1, 2, vec![0; 2]))
             .unwrap_err()
             .contains("unsupported"));
+    }
+
+    #[test]
+    fn a_huge_claimed_size_is_an_error_not_an_overflow() {
+        let huge = 1u32 << 31;
+        for (width, height, step) in [(huge, huge, 0), (u32::MAX, u32::MAX, u32::MAX), (1, huge, huge)] {
+            let err = decode_rgb(&raw("rgba8", width, height, step, Vec::new())).unwrap_err();
+            assert!(
+                ["too large", "needs", "smaller than"].iter().any(|s| err.contains(s)),
+                "{err}"
+            );
+        }
     }
 
     #[test]

@@ -22,10 +22,17 @@ struct Edge {
     samples: Vec<TimedPose>,
 }
 
+/// REP 105's global frames: an edge below one of them on a plain topic is the
+/// vehicle's pose, however still it stands (a parked car), never a mount.
+const GLOBAL_FRAMES: [&str; 4] = ["world", "map", "odom", "earth"];
+
 impl Edge {
-    fn is_static(&self) -> bool {
+    fn is_static(&self, parent: &str) -> bool {
         if self.on_static_topic {
             return true;
+        }
+        if GLOBAL_FRAMES.contains(&parent) {
+            return false;
         }
         // A transform that never changes over several samples is a fixed mount.
         self.samples.len() > 1 && self.samples.windows(2).all(|w| w[0].pose == w[1].pose)
@@ -67,33 +74,35 @@ impl TransformTree {
     fn static_parent(&self, child: &str) -> Option<(&str, &Isometry3<f64>)> {
         self.edges
             .iter()
-            .find(|((_, c), edge)| c == child && edge.is_static() && !edge.samples.is_empty())
+            .find(|((p, c), edge)| c == child && edge.is_static(p) && !edge.samples.is_empty())
             .and_then(|((p, _), edge)| edge.samples.last().map(|s| (p.as_str(), &s.pose)))
     }
 
     /// Follow static edges up from `frame` to the root of its static subtree: returns
-    /// (root frame, root_from_frame). None when the frame has no static parent at all.
+    /// (root frame, root_from_frame). None when the frame has no static parent at all, or
+    /// when its chain runs in a cycle (which has no root to give).
     pub fn static_root_from(&self, frame: &str) -> Option<(String, Isometry3<f64>)> {
         let mut current = frame.to_string();
         let mut root_from_frame = Isometry3::identity();
-        let mut hops = 0;
+        let mut visited = std::collections::BTreeSet::from([current.clone()]);
         while let Some((parent, parent_from_current)) = self.static_parent(&current) {
             root_from_frame = parent_from_current * root_from_frame;
             current = parent.to_string();
-            hops += 1;
-            if hops > 64 {
-                // A cycle in the tree; stop rather than loop forever.
-                break;
+            if !visited.insert(current.clone()) {
+                tracing::warn!(
+                    "the static transforms above {frame} run in a cycle through {current}; its mounting is not used"
+                );
+                return None;
             }
         }
-        (hops > 0).then_some((current, root_from_frame))
+        (visited.len() > 1).then_some((current, root_from_frame))
     }
 
     /// The dynamic transform whose child is `frame`: (parent frame, samples in time order).
     pub fn dynamic_parent(&self, frame: &str) -> Option<(String, Vec<TimedPose>)> {
         self.edges
             .iter()
-            .filter(|((_, c), edge)| c == frame && !edge.is_static())
+            .filter(|((p, c), edge)| c == frame && !edge.is_static(p))
             .max_by_key(|(_, edge)| edge.samples.len())
             .map(|((p, _), edge)| {
                 let mut samples = edge.samples.clone();
@@ -156,6 +165,30 @@ mod tests {
         tree.add(tf("base_link", "cam", 0.3, 10), false);
         assert!(tree.static_root_from("cam").is_some());
         assert!(tree.dynamic_parent("cam").is_none());
+    }
+
+    #[test]
+    fn a_parked_vehicle_on_tf_is_still_a_trajectory() {
+        let mut tree = TransformTree::default();
+        tree.add(tf("base_link", "cam", 0.3, 0), true);
+        tree.add(tf("odom", "base_link", 5.0, 0), false);
+        tree.add(tf("odom", "base_link", 5.0, 100), false);
+        let (root, _) = tree.static_root_from("cam").unwrap();
+        assert_eq!(root, "base_link");
+        let (parent, samples) = tree.dynamic_parent("base_link").unwrap();
+        assert_eq!((parent.as_str(), samples.len()), ("odom", 2));
+    }
+
+    #[test]
+    fn a_static_cycle_gives_no_mounting() {
+        let mut tree = TransformTree::default();
+        tree.add(tf("cam_front", "cam_front", 1.0, 0), true);
+        assert!(tree.static_root_from("cam_front").is_none());
+        tree.add(tf("a", "b", 1.0, 0), true);
+        tree.add(tf("b", "a", 1.0, 0), true);
+        assert!(tree.static_root_from("a").is_none());
+        tree.add(tf("base", "cam", 1.0, 0), true);
+        assert!(tree.static_root_from("cam").is_some());
     }
 }
 

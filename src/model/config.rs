@@ -178,6 +178,19 @@ impl ModelConfig {
         if self.ray_head_hidden == 0 || self.mlp_ratio == 0 {
             return fail("ray_head_hidden and mlp_ratio must be positive".into());
         }
+        // A zero or negative epsilon turns every normalized token into NaN.
+        if !(self.layer_norm_eps.is_finite() && self.layer_norm_eps > 0.0) {
+            return fail(format!(
+                "layer_norm_eps {} must be a positive number",
+                self.layer_norm_eps
+            ));
+        }
+        if !self.time_embed_scale.is_finite() {
+            return fail(format!(
+                "time_embed_scale {} must be finite",
+                self.time_embed_scale
+            ));
+        }
         Ok(())
     }
 

@@ -373,6 +373,13 @@ fn config_json_roundtrip_and_validation() {
         ..tiny()
     };
     assert!(matches!(bad.validate(), Err(ModelError::Config(_))));
+    for eps in [0.0, -1.0, f64::NAN] {
+        let bad = ModelConfig {
+            layer_norm_eps: eps,
+            ..tiny()
+        };
+        assert!(matches!(bad.validate(), Err(ModelError::Config(_))), "{eps}");
+    }
     assert!(ModelConfig::preset("medium").is_err());
 }
 

@@ -41,7 +41,7 @@ pub fn copy_input<W: Write + Seek>(
         source,
     })?;
     let mut source = BufReader::with_capacity(1 << 20, file);
-    let mut reader = LinearReader::new();
+    let mut reader = LinearReader::new_with_options(crate::log::linear_reader_options());
     let mut stats = CopyStats::default();
     let mut records = 0u64;
     // Channels whose messages are left out, and channels already warned about.

@@ -7,7 +7,7 @@
 //!
 //! | topic | schema | frame_id | Rerun |
 //! |---|---|---|---|
-//! | `/rig3r/tf` | foxglove.FrameTransforms | `rig3r_world` → `rig3r_rig` → `rig3r_<cam>` | Transform3D |
+//! | `/rig3r/tf` | foxglove.FrameTransforms | `rig3r_world` → `rig3r_rig`, `rig3r_world` → `rig3r_<cam>` | Transform3D |
 //! | `/rig3r/trajectory` | foxglove.PosesInFrame | `rig3r_world` | InstancePoses3D |
 //! | `/rig3r/<cam>/points` | foxglove.PointCloud | `rig3r_<cam>` | Points3D with colours |
 //! | `/rig3r/<cam>/calibration` | foxglove.CameraCalibration | `rig3r_<cam>` | Pinhole |

@@ -397,6 +397,14 @@ pub fn process_scanned_with_sink(
     }
     let sync_report = rig_stream.synchronizer.report();
     warnings.extend(rig_stream.windower.warnings().iter().cloned());
+    // Copying the input (an earlier run's /rig3r/ channels left out, a damaged tail).
+    warnings.extend(writer.warnings().iter().cloned());
+    if state.frames_posed == 0 {
+        warnings.push(format!(
+            "no frame of the {} windows was posed (no predicted raymap gave a camera): the output holds the input and no results",
+            state.windows
+        ));
+    }
     if state.windows == 0 {
         return Err(PipelineError::Input(format!(
             "{}: not enough synchronized camera frames to make a single window ({})",

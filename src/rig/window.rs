@@ -66,11 +66,13 @@ impl WindowConfig {
                 why: "a window needs at least one timestep".into(),
             });
         }
-        if timesteps * cameras > self.frame_budget {
+        // Checked: a huge --window-timesteps must not wrap below the budget.
+        let frames = timesteps.checked_mul(cameras);
+        if frames.is_none_or(|frames| frames > self.frame_budget) {
             return Err(RigError::Window {
                 why: format!(
                     "{timesteps} timesteps x {cameras} cameras = {} frames per window exceeds the frame budget of {}; raise the budget or use fewer timesteps",
-                    timesteps * cameras,
+                    frames.map_or_else(|| "more".to_string(), |f| f.to_string()),
                     self.frame_budget
                 ),
             });
@@ -506,6 +508,14 @@ mod tests {
         assert_eq!((plan.timesteps, plan.stride), (24, 12));
         let too_many = config.plan(30).expect_err("too many").to_string();
         assert!(too_many.contains("budget"), "{too_many}");
+        // Timesteps times cameras past usize::MAX is refused, not wrapped below the budget.
+        let wrapping = WindowConfig {
+            timesteps: Some(1 << 63),
+            frame_budget: 4,
+            ..WindowConfig::default()
+        };
+        let err = wrapping.plan(2).expect_err("overflow").to_string();
+        assert!(err.contains("budget"), "{err}");
 
         let clamped = WindowConfig {
             timesteps: Some(4),

@@ -250,6 +250,13 @@ impl TrainConfig {
                 opt.lr
             ));
         }
+        // Outside [0, 1] the cosine would end below zero (a negative learning rate) or above lr.
+        if !(0.0..=1.0).contains(&opt.min_lr_ratio) {
+            return fail(format!(
+                "min_lr_ratio {} must be in [0, 1]",
+                opt.min_lr_ratio
+            ));
+        }
         if !(0.0..1.0).contains(&opt.beta1) || !(0.0..1.0).contains(&opt.beta2) || opt.eps <= 0.0 {
             return fail("AdamW needs 0 <= beta1, beta2 < 1 and eps > 0".into());
         }

@@ -176,6 +176,18 @@ pub fn run_training(
             )?
         }
         None => {
+            // A fresh run into an earlier run's directory would mix the two: its loss
+            // history cut, its checkpoints interleaved with the new ones and pruned.
+            let earlier = list_checkpoints(out)?;
+            if !earlier.is_empty() || out.join(LOSS_CSV).exists() {
+                return Err(TrainError::Config(format!(
+                    "{} already holds a run ({} checkpoints, the newest at step {}); continue it with --resume {}, or train into another --out",
+                    out.display(),
+                    earlier.len(),
+                    earlier.last().map_or(0, |(step, _)| *step),
+                    out.display()
+                )));
+            }
             let mut config = options.config.clone();
             if let Some(steps) = options.steps {
                 config.steps = steps;

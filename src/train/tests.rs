@@ -478,6 +478,11 @@ fn run_writes_outputs_and_resumes_the_csv() {
     let model = Rig3r::load_dir(&dir.path().join(MODEL_DIR), &Device::Cpu).expect("load");
     assert_eq!(model.config(), &tiny());
 
+    // A fresh run into the same directory is refused and changes nothing.
+    let err = run_training(&options, |_| {}).expect_err("a second fresh run");
+    assert!(err.to_string().contains("--resume"), "{err}");
+    assert_eq!(std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv"), csv);
+
     // Resume from the step-2 checkpoint: row 3 is recomputed identically.
     let resumed = TrainOptions {
         resume: Some(dir.path().join(checkpoint_name(2))),
@@ -550,6 +555,12 @@ fn synth_config_defaults_are_valid() {
     config.validate().expect("valid");
     assert_eq!(config.synth, SynthSampleConfig::default());
     assert_eq!(config.synth.metadata_dropout, 0.5);
+    for ratio in [-0.1, 1.5, f64::NAN] {
+        let mut bad = config.clone();
+        bad.optimizer.min_lr_ratio = ratio;
+        let err = bad.validate().expect_err("refused").to_string();
+        assert!(err.contains("min_lr_ratio"), "{err}");
+    }
 }
 
 /// Step-time breakdown of the small preset at 8 frames; run in release:

@@ -28,6 +28,13 @@ impl AtomicFile {
                 ));
             }
         }
+        // Refused now: the rename at the end would fail only after all the work.
+        if destination.is_dir() {
+            return Err(std::io::Error::new(
+                std::io::ErrorKind::InvalidInput,
+                format!("output {} is a directory; name a file", destination.display()),
+            ));
+        }
         let dir = destination
             .parent()
             .filter(|p| !p.as_os_str().is_empty())
@@ -88,10 +95,23 @@ impl Drop for AtomicFile {
     }
 }
 
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (a.canonicalize(), b.canonicalize()) {
-        (Ok(a), Ok(b)) => a == b,
-        _ => a == b,
+/// Whether two paths name one file, also when neither exists yet (then their
+/// directories are resolved: `out.mcap` and `./out.mcap` are one file).
+pub fn same_file(a: &Path, b: &Path) -> bool {
+    resolved(a) == resolved(b)
+}
+
+fn resolved(path: &Path) -> PathBuf {
+    if let Ok(full) = path.canonicalize() {
+        return full;
+    }
+    let dir = path
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
+    match (dir.canonicalize(), path.file_name()) {
+        (Ok(dir), Some(name)) => dir.join(name),
+        _ => path.to_path_buf(),
     }
 }
 
@@ -99,6 +119,24 @@ fn same_file(a: &Path, b: &Path) -> bool {
 mod tests {
     use super::*;
     use std::io::Write;
+
+    #[test]
+    fn same_file_resolves_paths_that_do_not_exist_yet() {
+        let dir = tempfile::tempdir().unwrap();
+        let a = dir.path().join("out.mcap");
+        let b = dir.path().join(".").join("out.mcap");
+        assert!(same_file(&a, &b));
+        assert!(!same_file(&a, &dir.path().join("report.json")));
+        std::fs::write(&a, b"x").unwrap();
+        assert!(same_file(&a, &b));
+    }
+
+    #[test]
+    fn a_directory_is_refused_as_destination() {
+        let dir = tempfile::tempdir().unwrap();
+        let err = AtomicFile::create(dir.path(), &[]).err().expect("refused");
+        assert!(err.to_string().contains("is a directory"), "{err}");
+    }
 
     #[test]
     fn commit_renames_and_drop_cleans_up() {
