@@ -468,3 +468,41 @@ fn a_corrupt_record_length_is_damage_not_an_allocation() {
         "{stdout}{stderr}"
     );
 }
+
+#[test]
+fn an_interrupted_process_leaves_no_partial_output() {
+    let dir = tempfile::tempdir().unwrap();
+    let sample = Path::new(env!("CARGO_MANIFEST_DIR")).join("sample-logs/5cam-15s.mcap");
+    let out = dir.path().join("out.mcap");
+    let report = dir.path().join("report.json");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+        .args(["process", "--random-weights"])
+        .arg(&sample)
+        .arg("-o")
+        .arg(&out)
+        .arg("--report")
+        .arg(&report)
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let partials = || -> Vec<String> {
+        std::fs::read_dir(dir.path())
+            .unwrap()
+            .filter_map(|e| e.ok())
+            .map(|e| e.file_name().to_string_lossy().to_string())
+            .filter(|name| name.ends_with(".partial"))
+            .collect()
+    };
+    // Wait until the output is being written (the input is copied first), then interrupt.
+    let started = std::time::Instant::now();
+    while partials().len() < 2 && started.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    assert_eq!(partials().len(), 2, "the output and the report are being written");
+    // SAFETY: sends a signal to our own child.
+    unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
+    let status = child.wait().unwrap();
+    assert_eq!(status.code(), Some(130), "{status:?}");
+    assert!(partials().is_empty(), "{:?}", partials());
+    assert!(!out.exists() && !report.exists());
+}

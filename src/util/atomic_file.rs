@@ -1,16 +1,72 @@
 //! Outputs are written to a temporary file beside the destination and
 //! renamed into place only when complete, so a crash never leaves a
 //! half-written file under the real name and the input is never touched.
+//! After [`remove_partials_on_interrupt`], Ctrl-C (or SIGTERM) removes the
+//! temporary files too.
 
 use std::fs::File;
 use std::io::BufWriter;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicPtr, Ordering};
 
 /// A file being written; `commit` renames it into place, dropping without commit removes it.
 pub struct AtomicFile {
     temporary: PathBuf,
     destination: PathBuf,
     committed: bool,
+    /// Its entry in [`PARTIALS`], when there was a free one.
+    slot: Option<usize>,
+}
+
+/// The temporary files being written now, as C strings, for the signal handler: `unlink` is
+/// async-signal-safe, and the handler neither allocates nor locks. Entries are leaked, never
+/// freed, so a handler running on another thread never reads freed memory.
+static PARTIALS: [AtomicPtr<libc::c_char>; 16] =
+    [const { AtomicPtr::new(std::ptr::null_mut()) }; 16];
+
+fn register(path: &Path) -> Option<usize> {
+    use std::os::unix::ffi::OsStrExt;
+    let raw = std::ffi::CString::new(path.as_os_str().as_bytes())
+        .ok()?
+        .into_raw();
+    let slot = PARTIALS.iter().position(|entry| {
+        entry
+            .compare_exchange(std::ptr::null_mut(), raw, Ordering::SeqCst, Ordering::SeqCst)
+            .is_ok()
+    });
+    if slot.is_none() {
+        // SAFETY: `raw` came from `into_raw` above and was stored nowhere.
+        drop(unsafe { std::ffi::CString::from_raw(raw) });
+    }
+    slot
+}
+
+fn unregister(slot: Option<usize>) {
+    if let Some(slot) = slot {
+        PARTIALS[slot].store(std::ptr::null_mut(), Ordering::SeqCst);
+    }
+}
+
+extern "C" fn remove_partials_and_exit(signal: libc::c_int) {
+    for entry in &PARTIALS {
+        let raw = entry.load(Ordering::SeqCst);
+        if !raw.is_null() {
+            // SAFETY: a NUL-terminated string that is never freed.
+            unsafe { libc::unlink(raw) };
+        }
+    }
+    // SAFETY: _exit is async-signal-safe; the shell's convention for a death by signal.
+    unsafe { libc::_exit(128 + signal) };
+}
+
+/// Makes SIGINT and SIGTERM remove every temporary file still being written, then exit
+/// with 128 + the signal: an interrupted run leaves neither a result nor a hidden partial.
+pub fn remove_partials_on_interrupt() {
+    let handler = remove_partials_and_exit as extern "C" fn(libc::c_int) as libc::sighandler_t;
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: installs a handler that only calls async-signal-safe functions.
+        unsafe { libc::signal(signal, handler) };
+    }
 }
 
 impl AtomicFile {
@@ -44,10 +100,12 @@ impl AtomicFile {
             .map(|n| n.to_string_lossy().to_string())
             .unwrap_or_else(|| "out".into());
         let temporary = dir.join(format!(".{name}.{}.partial", std::process::id()));
+        let slot = register(&temporary);
         Ok(AtomicFile {
             temporary,
             destination: destination.to_path_buf(),
             committed: false,
+            slot,
         })
     }
 
@@ -83,6 +141,7 @@ impl AtomicFile {
             )
         })?;
         self.committed = true;
+        unregister(self.slot.take());
         Ok(())
     }
 }
@@ -92,6 +151,7 @@ impl Drop for AtomicFile {
         if !self.committed {
             let _ = std::fs::remove_file(&self.temporary);
         }
+        unregister(self.slot.take());
     }
 }
 
