@@ -380,6 +380,26 @@ fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
         assert_eq!(std::fs::read(&log).unwrap(), before, "{args:?}: the log changed");
         assert!(!out.exists(), "{args:?}: an output was written");
     }
+    // A report that cannot be written, and an output that is a directory, fail before the run.
+    let missing_dir = dir.path().join("no-such-dir").join("report.json");
+    let cases: [(&[&std::ffi::OsStr], &str); 2] = [
+        (&[out.as_os_str(), "--report".as_ref(), missing_dir.as_os_str()], "the report"),
+        (&[dir.path().as_os_str()], "is a directory"),
+    ];
+    for (args, expected) in cases {
+        let output = std::process::Command::new(binary)
+            .args(["process", "--random-weights"])
+            .arg(&log)
+            .arg("-o")
+            .args(args)
+            .output()
+            .unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!output.status.success(), "{args:?}: {stderr}");
+        assert!(stderr.contains(expected) && !stderr.contains("panicked"), "{args:?}: {stderr}");
+        assert!(!stderr.contains("windows"), "{args:?}: the run started: {stderr}");
+        assert!(!out.exists(), "{args:?}: an output was written");
+    }
 }
 
 #[test]
