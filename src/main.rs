@@ -372,12 +372,18 @@ fn main() {
 
 /// Writes the run report into the temporary file reserved before the run and renames it into place.
 fn write_report(
-    (file, mut writer): (rig3r::util::atomic_file::AtomicFile, std::io::BufWriter<std::fs::File>),
+    (file, mut writer): (
+        rig3r::util::atomic_file::AtomicFile,
+        std::io::BufWriter<std::fs::File>,
+    ),
     json: &str,
 ) -> std::io::Result<()> {
     use std::io::Write;
     writer.write_all(json.as_bytes())?;
-    writer.into_inner().map_err(|e| e.into_error())?.sync_all()?;
+    writer
+        .into_inner()
+        .map_err(|e| e.into_error())?
+        .sync_all()?;
     file.commit()
 }
 
@@ -484,7 +490,10 @@ fn run(cli: Cli) -> Result<()> {
                     .iter()
                     .find(|(_, earlier)| rig3r::util::atomic_file::same_file(path, earlier))
                 {
-                    bail!("{flag} {} is also {other}; refusing to overwrite it", path.display());
+                    bail!(
+                        "{flag} {} is also {other}; refusing to overwrite it",
+                        path.display()
+                    );
                 }
             }
             // Created now, so an unwritable report path fails before the run, not after it.

@@ -354,14 +354,28 @@ fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
     let binary = env!("CARGO_BIN_EXE_rig3r");
     let dir = tempfile::tempdir().unwrap();
     let log = dir.path().join("drive.mcap");
-    write_log(&log, WireEncoding::Protobuf, &[jpeg(32, 24, 1), jpeg(32, 24, 2)], None);
+    write_log(
+        &log,
+        WireEncoding::Protobuf,
+        &[jpeg(32, 24, 1), jpeg(32, 24, 2)],
+        None,
+    );
     let before = std::fs::read(&log).unwrap();
     let out = dir.path().join("out.mcap");
     let dotted_out = dir.path().join(".").join("out.mcap");
     let cases: [(&[&std::ffi::OsStr], &str); 3] = [
-        (&[out.as_os_str(), "--report".as_ref(), log.as_os_str()], "--report"),
-        (&[out.as_os_str(), "--report".as_ref(), dotted_out.as_os_str()], "--report"),
-        (&[out.as_os_str(), "--rrd".as_ref(), log.as_os_str()], "--rrd"),
+        (
+            &[out.as_os_str(), "--report".as_ref(), log.as_os_str()],
+            "--report",
+        ),
+        (
+            &[out.as_os_str(), "--report".as_ref(), dotted_out.as_os_str()],
+            "--report",
+        ),
+        (
+            &[out.as_os_str(), "--rrd".as_ref(), log.as_os_str()],
+            "--rrd",
+        ),
     ];
     for (args, flag) in cases {
         let output = std::process::Command::new(binary)
@@ -374,16 +388,29 @@ fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert!(!output.status.success(), "{args:?}: {stderr}");
         assert!(
-            stderr.contains(flag) && stderr.contains("refusing to overwrite") && !stderr.contains("panicked"),
+            stderr.contains(flag)
+                && stderr.contains("refusing to overwrite")
+                && !stderr.contains("panicked"),
             "{args:?}: {stderr}"
         );
-        assert_eq!(std::fs::read(&log).unwrap(), before, "{args:?}: the log changed");
+        assert_eq!(
+            std::fs::read(&log).unwrap(),
+            before,
+            "{args:?}: the log changed"
+        );
         assert!(!out.exists(), "{args:?}: an output was written");
     }
     // A report that cannot be written, and an output that is a directory, fail before the run.
     let missing_dir = dir.path().join("no-such-dir").join("report.json");
     let cases: [(&[&std::ffi::OsStr], &str); 2] = [
-        (&[out.as_os_str(), "--report".as_ref(), missing_dir.as_os_str()], "the report"),
+        (
+            &[
+                out.as_os_str(),
+                "--report".as_ref(),
+                missing_dir.as_os_str(),
+            ],
+            "the report",
+        ),
         (&[dir.path().as_os_str()], "is a directory"),
     ];
     for (args, expected) in cases {
@@ -396,8 +423,14 @@ fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
             .unwrap();
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert!(!output.status.success(), "{args:?}: {stderr}");
-        assert!(stderr.contains(expected) && !stderr.contains("panicked"), "{args:?}: {stderr}");
-        assert!(!stderr.contains("windows"), "{args:?}: the run started: {stderr}");
+        assert!(
+            stderr.contains(expected) && !stderr.contains("panicked"),
+            "{args:?}: {stderr}"
+        );
+        assert!(
+            !stderr.contains("windows"),
+            "{args:?}: the run started: {stderr}"
+        );
         assert!(!out.exists(), "{args:?}: an output was written");
     }
 }
@@ -408,7 +441,10 @@ fn two_channels_of_one_camera_get_distinct_names_and_a_warning() {
     let path = dir.path().join("twins.mcap");
     let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
     let mut writer = TypedWriter::new(file, WireEncoding::Protobuf).unwrap();
-    let topics = ["/camera/front/image_raw/compressed", "/camera/front/compressed"];
+    let topics = [
+        "/camera/front/image_raw/compressed",
+        "/camera/front/compressed",
+    ];
     let channels: Vec<u16> = topics
         .iter()
         .map(|t| writer.channel(t, MessageType::CompressedImage).unwrap())
@@ -423,7 +459,12 @@ fn two_channels_of_one_camera_get_distinct_names_and_a_warning() {
     }
     writer.finish().unwrap();
     let reader = LogReader::open(&path).unwrap();
-    let names: Vec<&str> = reader.info.cameras.iter().map(|c| c.name.as_str()).collect();
+    let names: Vec<&str> = reader
+        .info
+        .cameras
+        .iter()
+        .map(|c| c.name.as_str())
+        .collect();
     assert_eq!(names, ["front", "front_2"]);
     assert!(
         reader
@@ -443,7 +484,11 @@ fn two_channels_of_one_camera_get_distinct_names_and_a_warning() {
         .arg(&out)
         .output()
         .unwrap();
-    assert!(output.status.success(), "{}", String::from_utf8_lossy(&output.stderr));
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
 }
 
 #[test]
@@ -518,7 +563,11 @@ fn an_interrupted_process_leaves_no_partial_output() {
     while partials().len() < 2 && started.elapsed().as_secs() < 60 {
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
-    assert_eq!(partials().len(), 2, "the output and the report are being written");
+    assert_eq!(
+        partials().len(),
+        2,
+        "the output and the report are being written"
+    );
     // SAFETY: sends a signal to our own child.
     unsafe { libc::kill(child.id() as libc::pid_t, libc::SIGINT) };
     let status = child.wait().unwrap();

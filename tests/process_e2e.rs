@@ -243,7 +243,10 @@ fn random_model_end_to_end_poses_every_frame_and_copies_the_input() {
         );
     }
     assert!(
-        !report.warnings.iter().any(|w| w.contains("earlier rig3r result")),
+        !report
+            .warnings
+            .iter()
+            .any(|w| w.contains("earlier rig3r result")),
         "{:?}",
         report.warnings
     );

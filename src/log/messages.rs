@@ -442,11 +442,23 @@ mod tests {
             timestamp: None,
             parent_frame_id: "base_link".into(),
             child_frame_id: child.into(),
-            translation: Some(foxglove::messages::Vector3 { x: 1.0, y: 0.0, z: 2.0 }),
-            rotation: Some(foxglove::messages::Quaternion { x: 0.0, y: 0.0, z: 0.0, w }),
+            translation: Some(foxglove::messages::Vector3 {
+                x: 1.0,
+                y: 0.0,
+                z: 2.0,
+            }),
+            rotation: Some(foxglove::messages::Quaternion {
+                x: 0.0,
+                y: 0.0,
+                z: 0.0,
+                w,
+            }),
         };
         let protobuf = foxglove::messages::FrameTransforms {
-            transforms: vec![fg_transform("cam_front", 1.0), fg_transform("lidar_top", 0.0)],
+            transforms: vec![
+                fg_transform("cam_front", 1.0),
+                fg_transform("lidar_top", 0.0),
+            ],
         }
         .encode_to_vec();
         let ros_transform = |child: &str, w: f64| ros2::TransformStamped {
@@ -456,12 +468,24 @@ mod tests {
             },
             child_frame_id: child.into(),
             transform: ros2::Transform {
-                translation: ros2::Vector3 { x: 1.0, y: 0.0, z: 2.0 },
-                rotation: ros2::Quaternion { x: 0.0, y: 0.0, z: 0.0, w },
+                translation: ros2::Vector3 {
+                    x: 1.0,
+                    y: 0.0,
+                    z: 2.0,
+                },
+                rotation: ros2::Quaternion {
+                    x: 0.0,
+                    y: 0.0,
+                    z: 0.0,
+                    w,
+                },
             },
         };
         let cdr = ros2::encode(&ros2::TfMessage {
-            transforms: vec![ros_transform("cam_front", 1.0), ros_transform("lidar_top", 0.0)],
+            transforms: vec![
+                ros_transform("cam_front", 1.0),
+                ros_transform("lidar_top", 0.0),
+            ],
         });
         for (encoding, bytes) in [(WireEncoding::Protobuf, protobuf), (WireEncoding::Cdr, cdr)] {
             let (kept, rejected) =

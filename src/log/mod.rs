@@ -542,27 +542,27 @@ impl ScanState {
             ChannelKind::Transforms => {
                 messages::decode_transforms(&schema_name, wire, &message.data).and_then(
                     |(list, rejected)| {
-                    let on_static = is_static_topic(&channel.topic);
-                    for t in list {
-                        let t = StampedTransform {
-                            stamp_ns: if t.stamp_ns == 0 {
-                                message.log_time
-                            } else {
-                                t.stamp_ns
-                            },
-                            ..t
-                        };
-                        self.transforms.add(t, on_static);
-                    }
-                    // The rest of the message is used; the channel's warning names what was not.
-                    match rejected.first() {
-                        Some(first) if rejected.len() > 1 => {
-                            Err(format!("{first} (and {} more)", rejected.len() - 1))
+                        let on_static = is_static_topic(&channel.topic);
+                        for t in list {
+                            let t = StampedTransform {
+                                stamp_ns: if t.stamp_ns == 0 {
+                                    message.log_time
+                                } else {
+                                    t.stamp_ns
+                                },
+                                ..t
+                            };
+                            self.transforms.add(t, on_static);
                         }
-                        Some(first) => Err(first.clone()),
-                        None => Ok(()),
-                    }
-                },
+                        // The rest of the message is used; the channel's warning names what was not.
+                        match rejected.first() {
+                            Some(first) if rejected.len() > 1 => {
+                                Err(format!("{first} (and {} more)", rejected.len() - 1))
+                            }
+                            Some(first) => Err(first.clone()),
+                            None => Ok(()),
+                        }
+                    },
                 )
             }
             ChannelKind::PointCloud => {
@@ -605,16 +605,6 @@ impl ScanState {
             suffix += 1;
             name = format!("{base_name}_{suffix}");
         }
-        if let Some(twin) = self
-            .cameras
-            .iter()
-            .find(|c| !payload.frame_id.is_empty() && c.frame_id == payload.frame_id)
-        {
-            self.warnings.push(format!(
-                "channels {} and {topic} share the frame_id '{}': they look like one camera, and both are used, as cameras {} and {name}",
-                twin.topic, payload.frame_id, twin.name
-            ));
-        }
         self.cameras.push(CameraStream {
             name,
             topic: topic.to_string(),
@@ -646,6 +636,17 @@ impl ScanState {
     }
 
     fn finish(mut self, path: &Path, file_bytes: u64, has_summary: bool) -> LogInfo {
+        for (k, camera) in self.cameras.iter().enumerate() {
+            if let Some(twin) = self.cameras[..k]
+                .iter()
+                .find(|c| !camera.frame_id.is_empty() && c.frame_id == camera.frame_id)
+            {
+                self.warnings.push(format!(
+                    "{}: channels {} and {} share the frame_id '{}': they look like one camera, and both are used, as cameras {} and {}",
+                    path.display(), twin.topic, camera.topic, camera.frame_id, twin.name, camera.name
+                ));
+            }
+        }
         for (channel_id, (count, first)) in &self.bad_messages {
             let topic = self
                 .channels

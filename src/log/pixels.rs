@@ -156,10 +156,16 @@ mod tests {
     #[test]
     fn a_huge_claimed_size_is_an_error_not_an_overflow() {
         let huge = 1u32 << 31;
-        for (width, height, step) in [(huge, huge, 0), (u32::MAX, u32::MAX, u32::MAX), (1, huge, huge)] {
+        for (width, height, step) in [
+            (huge, huge, 0),
+            (u32::MAX, u32::MAX, u32::MAX),
+            (1, huge, huge),
+        ] {
             let err = decode_rgb(&raw("rgba8", width, height, step, Vec::new())).unwrap_err();
             assert!(
-                ["too large", "needs", "smaller than"].iter().any(|s| err.contains(s)),
+                ["too large", "needs", "smaller than"]
+                    .iter()
+                    .any(|s| err.contains(s)),
                 "{err}"
             );
         }

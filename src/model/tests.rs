@@ -378,7 +378,10 @@ fn config_json_roundtrip_and_validation() {
             layer_norm_eps: eps,
             ..tiny()
         };
-        assert!(matches!(bad.validate(), Err(ModelError::Config(_))), "{eps}");
+        assert!(
+            matches!(bad.validate(), Err(ModelError::Config(_))),
+            "{eps}"
+        );
     }
     assert!(ModelConfig::preset("medium").is_err());
 }

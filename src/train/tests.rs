@@ -481,7 +481,10 @@ fn run_writes_outputs_and_resumes_the_csv() {
     // A fresh run into the same directory is refused and changes nothing.
     let err = run_training(&options, |_| {}).expect_err("a second fresh run");
     assert!(err.to_string().contains("--resume"), "{err}");
-    assert_eq!(std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv"), csv);
+    assert_eq!(
+        std::fs::read_to_string(dir.path().join(LOSS_CSV)).expect("csv"),
+        csv
+    );
 
     // Resume from the step-2 checkpoint: row 3 is recomputed identically.
     let resumed = TrainOptions {

@@ -31,7 +31,12 @@ fn register(path: &Path) -> Option<usize> {
         .into_raw();
     let slot = PARTIALS.iter().position(|entry| {
         entry
-            .compare_exchange(std::ptr::null_mut(), raw, Ordering::SeqCst, Ordering::SeqCst)
+            .compare_exchange(
+                std::ptr::null_mut(),
+                raw,
+                Ordering::SeqCst,
+                Ordering::SeqCst,
+            )
             .is_ok()
     });
     if slot.is_none() {
@@ -88,7 +93,10 @@ impl AtomicFile {
         if destination.is_dir() {
             return Err(std::io::Error::new(
                 std::io::ErrorKind::InvalidInput,
-                format!("output {} is a directory; name a file", destination.display()),
+                format!(
+                    "output {} is a directory; name a file",
+                    destination.display()
+                ),
             ));
         }
         let dir = destination
