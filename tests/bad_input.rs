@@ -363,55 +363,31 @@ fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
     let before = std::fs::read(&log).unwrap();
     let out = dir.path().join("out.mcap");
     let dotted_out = dir.path().join(".").join("out.mcap");
-    let cases: [(&[&std::ffi::OsStr], &str); 3] = [
+    // A report that cannot be written and an output that is a directory fail before the run too.
+    let missing_dir = dir.path().join("no-such-dir").join("report.json");
+    let refusing = ["refusing to overwrite"];
+    let cases: [(&[&std::ffi::OsStr], &[&str]); 5] = [
         (
             &[out.as_os_str(), "--report".as_ref(), log.as_os_str()],
-            "--report",
+            &["--report", refusing[0]],
         ),
         (
             &[out.as_os_str(), "--report".as_ref(), dotted_out.as_os_str()],
-            "--report",
+            &["--report", refusing[0]],
         ),
         (
             &[out.as_os_str(), "--rrd".as_ref(), log.as_os_str()],
-            "--rrd",
+            &["--rrd", refusing[0]],
         ),
-    ];
-    for (args, flag) in cases {
-        let output = std::process::Command::new(binary)
-            .args(["process", "--random-weights"])
-            .arg(&log)
-            .arg("-o")
-            .args(args)
-            .output()
-            .unwrap();
-        let stderr = String::from_utf8_lossy(&output.stderr);
-        assert!(!output.status.success(), "{args:?}: {stderr}");
-        assert!(
-            stderr.contains(flag)
-                && stderr.contains("refusing to overwrite")
-                && !stderr.contains("panicked"),
-            "{args:?}: {stderr}"
-        );
-        assert_eq!(
-            std::fs::read(&log).unwrap(),
-            before,
-            "{args:?}: the log changed"
-        );
-        assert!(!out.exists(), "{args:?}: an output was written");
-    }
-    // A report that cannot be written, and an output that is a directory, fail before the run.
-    let missing_dir = dir.path().join("no-such-dir").join("report.json");
-    let cases: [(&[&std::ffi::OsStr], &str); 2] = [
         (
             &[
                 out.as_os_str(),
                 "--report".as_ref(),
                 missing_dir.as_os_str(),
             ],
-            "the report",
+            &["the report"],
         ),
-        (&[dir.path().as_os_str()], "is a directory"),
+        (&[dir.path().as_os_str()], &["is a directory"]),
     ];
     for (args, expected) in cases {
         let output = std::process::Command::new(binary)
@@ -424,12 +400,18 @@ fn an_output_that_names_the_log_or_another_output_is_refused_before_the_run() {
         let stderr = String::from_utf8_lossy(&output.stderr);
         assert!(!output.status.success(), "{args:?}: {stderr}");
         assert!(
-            stderr.contains(expected) && !stderr.contains("panicked"),
+            expected.iter().all(|e| stderr.contains(e)) && !stderr.contains("panicked"),
             "{args:?}: {stderr}"
         );
+        // Refused before the run: no window was processed, nothing was written.
         assert!(
             !stderr.contains("windows"),
             "{args:?}: the run started: {stderr}"
+        );
+        assert_eq!(
+            std::fs::read(&log).unwrap(),
+            before,
+            "{args:?}: the log changed"
         );
         assert!(!out.exists(), "{args:?}: an output was written");
     }
