@@ -8,6 +8,7 @@
 //! batches. A damaged file yields what can be read, with warnings.
 
 pub mod bench;
+mod cdr_reader;
 pub mod inspect;
 pub mod messages;
 pub mod pixels;

@@ -128,9 +128,11 @@ pub struct PointCloud2 {
     pub is_dense: bool,
 }
 
-/// Decode a CDR message (with its 4-byte encapsulation header).
+/// Decode a CDR message (with its 4-byte encapsulation header). Our own
+/// reader, not the `cdr` crate's: it checks each length prefix before it
+/// reads (`cdr_reader`).
 pub fn decode<'de, T: Deserialize<'de>>(bytes: &'de [u8]) -> Result<T, String> {
-    cdr::deserialize::<T>(bytes).map_err(|e| e.to_string())
+    super::cdr_reader::decode::<T>(bytes).map_err(|e| e.to_string())
 }
 
 /// Encode as little-endian CDR with the encapsulation header.
