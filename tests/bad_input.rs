@@ -557,3 +557,41 @@ fn an_interrupted_process_leaves_no_partial_output() {
     assert!(partials().is_empty(), "{:?}", partials());
     assert!(!out.exists() && !report.exists());
 }
+
+#[test]
+fn a_cdr_string_length_past_the_message_costs_one_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("ros2.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&path).unwrap());
+    let mut writer = TypedWriter::new(file, WireEncoding::Cdr).unwrap();
+    let channel = writer
+        .channel("/camera/front/compressed", MessageType::CompressedImage)
+        .unwrap();
+    for i in 0..4u64 {
+        let t = 1_000_000_000 + i * 100_000_000;
+        let mut bytes = rig3r::log::ros2::encode(&rig3r::log::ros2::CompressedImage {
+            header: rig3r::log::ros2::Header {
+                stamp: rig3r::log::ros2::Time::from_ns(t),
+                frame_id: "cam_front".into(),
+            },
+            format: "jpeg".into(),
+            data: jpeg(32, 24, i as u8),
+        });
+        if i == 2 {
+            // The frame_id's length prefix (after the encapsulation header and the
+            // stamp) claims nearly 4 GiB: the cdr crate allocated and zero-filled that
+            // (4.2 GB resident for `inspect`) before its error.
+            assert_eq!(&bytes[12..16], &10u32.to_le_bytes());
+            bytes[12..16].copy_from_slice(&0xFFFF_FFF0u32.to_le_bytes());
+        }
+        writer.write(channel, t, &bytes).unwrap();
+    }
+    writer.finish().unwrap();
+    let reader = LogReader::open(&path).unwrap();
+    assert_eq!(reader.info.cameras.len(), 1);
+    let frames: Vec<_> = reader.frames().unwrap().collect();
+    let good = frames.iter().filter(|f| f.is_ok()).count();
+    assert_eq!(good, 3, "the other frames are read");
+    let said = format!("{:?}", reader.info.warnings);
+    assert!(said.contains("runs past the message"), "{said}");
+}
