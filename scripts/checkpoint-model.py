@@ -11,11 +11,12 @@ run's `model/` gets at that step. Only the standard library is used, so it
 runs without the test venv.
 """
 
+import json
 import os
+import struct
 import sys
 
-sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-import weights  # noqa: E402
+PREFIX = "param."
 
 
 def main() -> int:
@@ -24,14 +25,48 @@ def main() -> int:
         return 2
     checkpoint, out = sys.argv[1], sys.argv[2]
     try:
-        config, step, tensors = weights.read(checkpoint)
-        if step is None:
-            raise weights.WeightsError(f"{checkpoint}: a model directory, not a checkpoint")
-        weights.write_model(out, config, tensors)
-    except (weights.WeightsError, OSError) as e:
-        print(e, file=sys.stderr)
+        with open(os.path.join(checkpoint, "state.json")) as f:
+            state = json.load(f)
+        model_config, step = state["model_config"], state["step"]
+        with open(os.path.join(checkpoint, "state.safetensors"), "rb") as f:
+            blob = f.read()
+        (header_len,) = struct.unpack("<Q", blob[:8])
+        header = json.loads(blob[8 : 8 + header_len])
+    except (OSError, KeyError, ValueError, struct.error) as e:
+        print(f"{checkpoint}: not a rig3r checkpoint: {e}", file=sys.stderr)
         return 1
-    print(f"{out}: {len(tensors)} tensors of step {step}")
+    data = blob[8 + header_len :]
+    names = sorted(k for k in header if k.startswith(PREFIX))
+    if not names:
+        print(f"{checkpoint}: no {PREFIX}* tensors", file=sys.stderr)
+        return 1
+    new_header, chunks, offset = {}, [], 0
+    for name in names:
+        entry = header[name]
+        start, end = entry["data_offsets"]
+        if not (0 <= start <= end <= len(data)):
+            print(f"{checkpoint}: {name} lies outside the file", file=sys.stderr)
+            return 1
+        chunks.append(data[start:end])
+        new_header[name[len(PREFIX) :]] = {
+            "dtype": entry["dtype"],
+            "shape": entry["shape"],
+            "data_offsets": [offset, offset + end - start],
+        }
+        offset += end - start
+    encoded = json.dumps(new_header, separators=(",", ":")).encode()
+    encoded += b" " * (-len(encoded) % 8)  # the data stays 8-byte aligned
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "config.json"), "w") as f:
+        json.dump(model_config, f, indent=2)
+    weights = os.path.join(out, "model.safetensors")
+    with open(weights + ".partial", "wb") as f:
+        f.write(struct.pack("<Q", len(encoded)))
+        f.write(encoded)
+        for chunk in chunks:
+            f.write(chunk)
+    os.replace(weights + ".partial", weights)
+    print(f"{out}: {len(names)} tensors of step {step}")
     return 0
 
 

@@ -778,98 +778,39 @@ fn pair_fraction_mixes_metadata_free_pairs_into_the_windows() {
     assert!(bad.validate().is_err());
 }
 
-/// `python3`, or $RIG3R_PYTHON: the weight scripts need the standard library only.
-fn python_for_scripts() -> std::path::PathBuf {
-    std::env::var_os("RIG3R_PYTHON")
-        .map(std::path::PathBuf::from)
-        .unwrap_or_else(|| "python3".into())
-}
-
-fn script(name: &str, args: &[&std::path::Path]) -> std::process::Output {
-    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("scripts")
-        .join(name);
-    std::process::Command::new(python_for_scripts())
-        .arg(&script)
-        .args(args)
-        .output()
-        .expect("run python")
-}
-
-fn run_script(name: &str, args: &[&std::path::Path]) {
-    let output = script(name, args);
-    assert!(
-        output.status.success(),
-        "{name} failed: {}",
-        String::from_utf8_lossy(&output.stderr)
-    );
-}
-
-fn weights_of(dir: &std::path::Path) -> std::collections::HashMap<String, Tensor> {
-    candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu).expect("weights")
-}
-
+/// `scripts/checkpoint-model.py` (standard library only, so `python3` or
+/// $RIG3R_PYTHON) writes a checkpoint's weights as the trainer's own model
+/// directory would hold them.
 #[test]
-fn checkpoint_and_average_scripts_write_loadable_models() {
+fn checkpoint_model_script_writes_the_trainers_weights() {
     let config = tiny_config(2);
     let dir = tempfile::tempdir().expect("tempdir");
     let mut trainer = trainer(&config);
     trainer.step_once().expect("step");
-    let (checkpoint_a, model_a) = (dir.path().join("ckpt-a"), dir.path().join("model-a"));
-    trainer.save_checkpoint(&checkpoint_a).expect("save");
-    trainer.save_model(&model_a).expect("save");
-    trainer.step_once().expect("step");
-    let model_b = dir.path().join("model-b");
-    trainer.save_model(&model_b).expect("save");
+    let (checkpoint, model) = (dir.path().join("checkpoint"), dir.path().join("model"));
+    trainer.save_checkpoint(&checkpoint).expect("save");
+    trainer.save_model(&model).expect("save");
 
-    // The checkpoint's weights, written by the script, are the trainer's own.
-    let from_checkpoint = dir.path().join("from-ckpt");
-    run_script("checkpoint-model.py", &[&checkpoint_a, &from_checkpoint]);
-    let (a, written) = (weights_of(&model_a), weights_of(&from_checkpoint));
-    assert_eq!(a.len(), written.len());
-    for (name, tensor) in &a {
-        assert_eq!(bits(tensor), bits(&written[name]), "{name}");
-    }
-
-    // The average of a checkpoint and a model directory is their mean.
-    let averaged = dir.path().join("average");
-    run_script("average-models.py", &[&averaged, &checkpoint_a, &model_b]);
-    let (b, mean) = (weights_of(&model_b), weights_of(&averaged));
-    assert_eq!(mean.len(), a.len());
-    let mut moved = 0;
-    for (name, tensor) in &mean {
-        let expected = ((&a[name] + &b[name]).expect("sum") * 0.5).expect("half");
-        let got = tensor.flatten_all().and_then(|t| t.to_vec1::<f32>());
-        let want = expected.flatten_all().and_then(|t| t.to_vec1::<f32>());
-        for (g, w) in got.expect("mean").iter().zip(want.expect("mean")) {
-            assert!(
-                (g - w).abs() <= 1e-6 * w.abs().max(1.0),
-                "{name}: {g} vs {w}"
-            );
-        }
-        moved += usize::from(bits(&a[name]) != bits(tensor));
-    }
+    let written = dir.path().join("from-checkpoint");
+    let python = std::env::var_os("RIG3R_PYTHON").unwrap_or_else(|| "python3".into());
+    let output = std::process::Command::new(python)
+        .arg(std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("scripts/checkpoint-model.py"))
+        .args([&checkpoint, &written])
+        .output()
+        .expect("run python");
     assert!(
-        moved > 0,
-        "one step changed no weight: the mean proves nothing"
+        output.status.success(),
+        "checkpoint-model.py failed: {}",
+        String::from_utf8_lossy(&output.stderr)
     );
-    Rig3r::load_dir(&averaged, &Device::Cpu).expect("the average loads as a model");
-
-    // Models of another config are refused.
-    let mut other = tiny();
-    other.enc_dim = 16;
-    let stranger = dir.path().join("stranger");
-    std::fs::create_dir_all(&stranger).expect("dir");
-    std::fs::write(stranger.join("config.json"), other.to_json()).expect("config");
-    std::fs::copy(
-        model_a.join("model.safetensors"),
-        stranger.join("model.safetensors"),
-    )
-    .expect("copy");
-    let refused = script(
-        "average-models.py",
-        &[&dir.path().join("refused"), &model_a, &stranger],
-    );
-    assert!(!refused.status.success());
-    assert!(String::from_utf8_lossy(&refused.stderr).contains("config differs"));
+    let load = |dir: &std::path::Path| {
+        candle_core::safetensors::load(dir.join("model.safetensors"), &Device::Cpu)
+            .expect("weights")
+    };
+    let (expected, got) = (load(&model), load(&written));
+    assert_eq!(expected.len(), got.len());
+    for (name, tensor) in &expected {
+        assert_eq!(bits(tensor), bits(&got[name]), "{name}");
+    }
+    Rig3r::load_dir(&written, &Device::Cpu).expect("loads as a model");
 }
