@@ -3,7 +3,9 @@
 //! every metadata field kept, or with none (`none`), how far apart it puts
 //! the frames of different timesteps and of one timestep against the
 //! targets, and the ego gains that divide its shrink of the ego motion out
-//! (the model cards' ego-motion diagnosis, and their `ego_gain.json`):
+//! (the model cards' ego-motion diagnosis, and their `ego_gain.json`), and
+//! how the predicted ego motion follows the true one (frame pairs of
+//! different timesteps binned by their true distance over the rig's size):
 //!   cargo run --release --example raymap_scale -- models/default
 //!   cargo run --release --example raymap_scale -- models/metadata-free none 48
 use nalgebra::Vector3;
@@ -11,6 +13,11 @@ use rig3r::model::Rig3r;
 use rig3r::train::config::SynthSampleConfig;
 use rig3r::train::sample::{SampleSource, SynthSource};
 use rig3r::util::stats::median;
+
+/// Bin edges of the true distance between two timesteps' frames, in units of
+/// the sample's rig size (the median true distance between frames of one
+/// timestep).
+const DISPLACEMENT_EDGES: [f64; 7] = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0];
 
 fn main() -> anyhow::Result<()> {
     let dir = std::env::args()
@@ -41,6 +48,13 @@ fn main() -> anyhow::Result<()> {
     // Distances between predicted centres over the targets', for frame pairs
     // of different timesteps (ego motion) and of one timestep (the rig).
     let (mut across_time, mut within_time) = (Vec::new(), Vec::new());
+    // Per displacement bin: predicted over true distance, and predicted
+    // distance over the true rig size.
+    let mut by_displacement = vec![(Vec::new(), Vec::new()); DISPLACEMENT_EDGES.len() + 1];
+    // The same pairs binned by the predicted distance (in true rig sizes, as a
+    // calibrated window is made metric): the true distance over the rig size,
+    // what a correction of the predicted ego motion would map it to.
+    let mut by_prediction = vec![Vec::new(); DISPLACEMENT_EDGES.len() + 1];
     for step in 0..samples {
         let sample = source.sample(77, 500_000 + step, 0)?;
         let prediction = model.forward(&sample.to_input(&device)?)?;
@@ -66,18 +80,41 @@ fn main() -> anyhow::Result<()> {
             Vector3::new(v[3 * k] as f64, v[3 * k + 1] as f64, v[3 * k + 2] as f64)
         };
         let frames = sample.frames.len();
+        let same_timestep =
+            |i: usize, j: usize| sample.frames[i].timestep == sample.frames[j].timestep;
+        let target_distance = |i: usize, j: usize| {
+            (vector(&sample.pose_centres, i) - vector(&sample.pose_centres, j)).norm()
+        };
+        let rig_size = median(
+            (0..frames)
+                .flat_map(|i| (i + 1..frames).map(move |j| (i, j)))
+                .filter(|&(i, j)| same_timestep(i, j))
+                .map(|(i, j)| target_distance(i, j)),
+        );
         for i in 0..frames {
             for j in i + 1..frames {
-                let target =
-                    (vector(&sample.pose_centres, i) - vector(&sample.pose_centres, j)).norm();
+                let target = target_distance(i, j);
                 if target < 0.01 {
                     continue;
                 }
                 let predicted = (centre(&pose_raymap, i) - centre(&pose_raymap, j)).norm();
-                if sample.frames[i].timestep == sample.frames[j].timestep {
+                if same_timestep(i, j) {
                     within_time.push(predicted / target);
                 } else {
                     across_time.push(predicted / target);
+                    if let Some(size) = rig_size.filter(|s| *s > 0.01) {
+                        let bin = DISPLACEMENT_EDGES
+                            .iter()
+                            .take_while(|&&edge| target / size > edge)
+                            .count();
+                        by_displacement[bin].0.push(predicted / target);
+                        by_displacement[bin].1.push(predicted / size);
+                        let bin = DISPLACEMENT_EDGES
+                            .iter()
+                            .take_while(|&&edge| predicted / size > edge)
+                            .count();
+                        by_prediction[bin].push(target / size);
+                    }
                 }
             }
         }
@@ -98,6 +135,36 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
+    }
+    println!("frame pairs of different timesteps by true distance (in rig sizes): pairs, median predicted / true distance, median predicted distance (in rig sizes)");
+    let range = |bin: usize| {
+        let low = if bin == 0 {
+            0.0
+        } else {
+            DISPLACEMENT_EDGES[bin - 1]
+        };
+        match DISPLACEMENT_EDGES.get(bin) {
+            Some(high) => format!("{low}-{high}"),
+            None => format!("> {low}"),
+        }
+    };
+    for (bin, (ratios, predicted)) in by_displacement.into_iter().enumerate() {
+        let label = range(bin);
+        println!(
+            "  {label:>7}: {:>6} pairs, {:.2}, {:.2}",
+            ratios.len(),
+            median(ratios).unwrap_or(f64::NAN),
+            median(predicted).unwrap_or(f64::NAN)
+        );
+    }
+    println!("the same pairs by predicted distance (in rig sizes): pairs, median true distance (in rig sizes)");
+    for (bin, truth) in by_prediction.into_iter().enumerate() {
+        let label = range(bin);
+        println!(
+            "  {label:>7}: {:>6} pairs, {:.2}",
+            truth.len(),
+            median(truth).unwrap_or(f64::NAN)
+        );
     }
     let (across_pairs, within_pairs) = (across_time.len(), within_time.len());
     let [pose, rig, points, across, within] = [pose, rig, points, across_time, within_time]
