@@ -19,6 +19,14 @@ use rig3r::util::stats::median;
 /// timestep).
 const DISPLACEMENT_EDGES: [f64; 7] = [0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0];
 
+/// The bin of `DISPLACEMENT_EDGES` a distance (in rig sizes) falls in.
+fn displacement_bin(rig_sizes: f64) -> usize {
+    DISPLACEMENT_EDGES
+        .iter()
+        .take_while(|&&edge| rig_sizes > edge)
+        .count()
+}
+
 fn main() -> anyhow::Result<()> {
     let dir = std::env::args()
         .nth(1)
@@ -103,17 +111,10 @@ fn main() -> anyhow::Result<()> {
                 } else {
                     across_time.push(predicted / target);
                     if let Some(size) = rig_size.filter(|s| *s > 0.01) {
-                        let bin = DISPLACEMENT_EDGES
-                            .iter()
-                            .take_while(|&&edge| target / size > edge)
-                            .count();
+                        let bin = displacement_bin(target / size);
                         by_displacement[bin].0.push(predicted / target);
                         by_displacement[bin].1.push(predicted / size);
-                        let bin = DISPLACEMENT_EDGES
-                            .iter()
-                            .take_while(|&&edge| predicted / size > edge)
-                            .count();
-                        by_prediction[bin].push(target / size);
+                        by_prediction[displacement_bin(predicted / size)].push(target / size);
                     }
                 }
             }

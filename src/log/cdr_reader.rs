@@ -362,7 +362,7 @@ mod tests {
             assert_eq!(ours, theirs);
             // Every cut short of the whole message is an error, never a panic.
             for cut in 0..bytes.len() {
-                let _ = decode::<T>(&bytes[..cut]);
+                assert!(decode::<T>(&bytes[..cut]).is_err(), "cut at {cut}");
             }
         }
     }
