@@ -6,6 +6,10 @@
 //! (the model cards' ego-motion diagnosis, and their `ego_gain.json`), and
 //! how the predicted ego motion follows the true one (frame pairs of
 //! different timesteps binned by their true distance over the rig's size):
+//! It also prints the two terms of each raymap loss (direction and centre
+//! errors, before beta), and the ego motion of centres refitted to the
+//! model's own pointmap (each frame's centre scaled so that its points lie on
+//! its rays): whether the pointmap holds a better ego motion than the raymap.
 //!   cargo run --release --example raymap_scale -- models/default
 //!   cargo run --release --example raymap_scale -- models/metadata-free none 48
 use nalgebra::Vector3;
@@ -56,6 +60,8 @@ fn main() -> anyhow::Result<()> {
     // Distances between predicted centres over the targets', for frame pairs
     // of different timesteps (ego motion) and of one timestep (the rig).
     let (mut across_time, mut within_time) = (Vec::new(), Vec::new());
+    let (mut fitted_across, mut fitted_within) = (Vec::new(), Vec::new());
+    let mut fitted_by_displacement = vec![Vec::new(); DISPLACEMENT_EDGES.len() + 1];
     // Per displacement bin: predicted over true distance, and predicted
     // distance over the true rig size.
     let mut by_displacement = vec![(Vec::new(), Vec::new()); DISPLACEMENT_EDGES.len() + 1];
@@ -63,6 +69,9 @@ fn main() -> anyhow::Result<()> {
     // calibrated window is made metric): the true distance over the rig size,
     // what a correction of the predicted ego motion would map it to.
     let mut by_prediction = vec![Vec::new(); DISPLACEMENT_EDGES.len() + 1];
+    // The two terms of each raymap loss (before beta): the mean direction
+    // error over on-image pixels and the mean centre error over frames.
+    let (mut pose_terms, mut rig_terms) = (LossTerms::default(), LossTerms::default());
     for step in 0..samples {
         let sample = source.sample(77, 500_000 + step, 0)?;
         let prediction = model.forward(&sample.to_input(&device)?)?;
@@ -88,6 +97,39 @@ fn main() -> anyhow::Result<()> {
             Vector3::new(v[3 * k] as f64, v[3 * k + 1] as f64, v[3 * k + 2] as f64)
         };
         let frames = sample.frames.len();
+        // Each frame's centre rescaled along itself so that its predicted
+        // points lie on its predicted rays: s = sum c'P X / sum c'P c over the
+        // valid pixels, P = I - d d' (d: the pixel's predicted direction).
+        let fitted: Vec<Vector3<f64>> = (0..frames)
+            .map(|k| {
+                let c = centre(&pose_raymap, k);
+                let (mut num, mut den) = (0.0, 0.0);
+                for p in 0..pixels {
+                    let i = k * pixels + p;
+                    if sample.point_mask[i] == 0.0 {
+                        continue;
+                    }
+                    let d = Vector3::new(
+                        pose_raymap[i * 6] as f64,
+                        pose_raymap[i * 6 + 1] as f64,
+                        pose_raymap[i * 6 + 2] as f64,
+                    );
+                    let Some(d) = d.try_normalize(1e-9) else {
+                        continue;
+                    };
+                    let x = vector(&pointmap, i);
+                    let pc = c - d * d.dot(&c);
+                    let px = x - d * d.dot(&x);
+                    num += pc.dot(&px);
+                    den += pc.dot(&pc);
+                }
+                if den > 1e-12 {
+                    c * (num / den)
+                } else {
+                    c
+                }
+            })
+            .collect();
         let same_timestep =
             |i: usize, j: usize| sample.frames[i].timestep == sample.frames[j].timestep;
         let target_distance = |i: usize, j: usize| {
@@ -106,10 +148,17 @@ fn main() -> anyhow::Result<()> {
                     continue;
                 }
                 let predicted = (centre(&pose_raymap, i) - centre(&pose_raymap, j)).norm();
+                let fitted_distance = (fitted[i] - fitted[j]).norm();
                 if same_timestep(i, j) {
                     within_time.push(predicted / target);
+                    fitted_within.push(fitted_distance / target);
                 } else {
                     across_time.push(predicted / target);
+                    fitted_across.push(fitted_distance / target);
+                    if let Some(size) = rig_size.filter(|s| *s > 0.01) {
+                        fitted_by_displacement[displacement_bin(target / size)]
+                            .push(fitted_distance / size);
+                    }
                     if let Some(size) = rig_size.filter(|s| *s > 0.01) {
                         let bin = displacement_bin(target / size);
                         by_displacement[bin].0.push(predicted / target);
@@ -119,6 +168,18 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
+        pose_terms.add(
+            &sample,
+            &pose_raymap,
+            &sample.pose_directions,
+            &sample.pose_centres,
+        );
+        rig_terms.add(
+            &sample,
+            &rig_raymap,
+            &sample.rig_directions,
+            &sample.rig_centres,
+        );
         for k in 0..frames {
             let rig_target = vector(&sample.rig_centres, k);
             let pose_target = vector(&sample.pose_centres, k);
@@ -158,6 +219,21 @@ fn main() -> anyhow::Result<()> {
             median(predicted).unwrap_or(f64::NAN)
         );
     }
+    println!(
+        "centres fitted to the pointmap, by true distance: median fitted distance (in rig sizes)"
+    );
+    for (bin, fitted) in fitted_by_displacement.into_iter().enumerate() {
+        println!(
+            "  {:>7}: {:.2}",
+            range(bin),
+            median(fitted).unwrap_or(f64::NAN)
+        );
+    }
+    println!(
+        "fitted / true distance: different timesteps {:.2}, one timestep {:.2}",
+        median(fitted_across).unwrap_or(f64::NAN),
+        median(fitted_within).unwrap_or(f64::NAN)
+    );
     println!("the same pairs by predicted distance (in rig sizes): pairs, median true distance (in rig sizes)");
     for (bin, truth) in by_prediction.into_iter().enumerate() {
         let label = range(bin);
@@ -167,6 +243,13 @@ fn main() -> anyhow::Result<()> {
             median(truth).unwrap_or(f64::NAN)
         );
     }
+    println!(
+        "raymap loss terms (before beta): pose directions {:.3}, pose centres {:.3}; rig directions {:.3}, rig centres {:.3}",
+        pose_terms.direction_mean(),
+        pose_terms.centre_mean(),
+        rig_terms.direction_mean(),
+        rig_terms.centre_mean()
+    );
     let (across_pairs, within_pairs) = (across_time.len(), within_time.len());
     let [pose, rig, points, across, within] = [pose, rig, points, across_time, within_time]
         .map(|ratios| median(ratios).unwrap_or(f64::NAN));
@@ -185,4 +268,56 @@ fn main() -> anyhow::Result<()> {
         within / across
     );
     Ok(())
+}
+
+/// Sums of one raymap loss's two terms over samples (as `train::loss` takes
+/// them: the centre is the pixel mean of the centre channels).
+#[derive(Default)]
+struct LossTerms {
+    direction_sum: f64,
+    pixels: f64,
+    centre_sum: f64,
+    frames: f64,
+}
+
+impl LossTerms {
+    fn add(
+        &mut self,
+        sample: &rig3r::train::sample::TrainingSample,
+        raymap: &[f32],
+        directions: &[f32],
+        centres: &[f32],
+    ) {
+        let pixels = sample.height * sample.width;
+        // Three floats at `offset` of a flat buffer as a vector.
+        let at = |values: &[f32], offset: usize| {
+            Vector3::new(
+                values[offset] as f64,
+                values[offset + 1] as f64,
+                values[offset + 2] as f64,
+            )
+        };
+        for k in 0..sample.frames.len() {
+            let mut centre = Vector3::zeros();
+            for p in 0..pixels {
+                let i = k * pixels + p;
+                centre += at(raymap, 6 * i + 3);
+                if sample.ray_mask[i] > 0.0 {
+                    self.direction_sum += (at(raymap, 6 * i) - at(directions, 3 * i)).norm();
+                    self.pixels += 1.0;
+                }
+            }
+            centre /= pixels as f64;
+            self.centre_sum += (centre - at(centres, 3 * k)).norm();
+            self.frames += 1.0;
+        }
+    }
+
+    fn direction_mean(&self) -> f64 {
+        self.direction_sum / self.pixels.max(1.0)
+    }
+
+    fn centre_mean(&self) -> f64 {
+        self.centre_sum / self.frames.max(1.0)
+    }
 }

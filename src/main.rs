@@ -27,6 +27,25 @@ enum Encoding {
     Ros2,
 }
 
+/// How long a calibrated window's fused trajectory is made.
+#[derive(Clone, Copy, ValueEnum)]
+enum EgoLengthArg {
+    /// Per window, the stretch that makes its frames of different timesteps agree best in the
+    /// images; the model's ego_gain.json where the images do not settle it
+    Images,
+    /// The model's ego_gain.json alone
+    Gain,
+}
+
+impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
+    fn from(arg: EgoLengthArg) -> Self {
+        match arg {
+            EgoLengthArg::Images => rig3r::pipeline::EgoLength::Images,
+            EgoLengthArg::Gain => rig3r::pipeline::EgoLength::Gain,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Show a log's channels, cameras, calibration, extrinsics, skew and ground truth.
@@ -124,6 +143,10 @@ enum Command {
         /// per channel estimated from the window's own poses.
         #[arg(long)]
         no_rigid_rig: bool,
+        /// How long each calibrated window's fused rig trajectory is made (its direction is the
+        /// model's).
+        #[arg(long, value_enum, default_value = "images")]
+        ego_length: EgoLengthArg,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
         /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
         /// discovery.json or the defaults.
@@ -165,6 +188,10 @@ enum Command {
         /// discovery.json or the defaults.
         #[arg(long, value_name = "FILE")]
         discovery: Option<PathBuf>,
+        /// How long each calibrated window's fused rig trajectory is made (its direction is the
+        /// model's).
+        #[arg(long, value_enum, default_value = "images")]
+        ego_length: EgoLengthArg,
         /// Print JSON for machines.
         #[arg(long)]
         json: bool,
@@ -474,6 +501,7 @@ fn run(cli: Cli) -> Result<()> {
             frame_budget,
             confidence,
             no_rigid_rig,
+            ego_length,
             discovery,
             report,
             rrd,
@@ -554,6 +582,7 @@ fn run(cli: Cli) -> Result<()> {
                 } else {
                     rig3r::pipeline::RigidRig::Estimated
                 },
+                ego_length: ego_length.into(),
                 ..Default::default()
             };
             // --discovery, else the model directory's discovery.json, else the defaults.
@@ -685,6 +714,7 @@ fn run(cli: Cli) -> Result<()> {
             ground_truth_raymaps,
             confidence,
             discovery,
+            ego_length,
             json,
         } => {
             use rig3r::eval::run::PredictorChoice;
@@ -703,6 +733,7 @@ fn run(cli: Cli) -> Result<()> {
                 predictor,
                 confidence,
                 discovery,
+                ego_length.into(),
                 json,
             )?)
         }

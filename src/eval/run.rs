@@ -41,7 +41,7 @@ use crate::discovery::DiscoveryConfig;
 use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
-    process_with_sink, GroundTruthPredictor, LoadedModel, ModelPredictor, PipelineError,
+    process_with_sink, EgoLength, GroundTruthPredictor, LoadedModel, ModelPredictor, PipelineError,
     ProcessOptions, RigidRig, WindowOutput, WindowPredictor, WindowSink,
 };
 use crate::rig::{MetadataSelection, WindowConfig};
@@ -207,6 +207,8 @@ pub struct EvalOptions {
     /// Clustering of the discovery rows instead of the model's own
     /// (`discovery.json` in its directory, else the defaults).
     pub discovery: Option<DiscoveryConfig>,
+    /// How calibrated windows' trajectory lengths are chosen (as `process --ego-length`).
+    pub ego_length: EgoLength,
 }
 
 /// Default confidence threshold of the pointmap table: every predicted
@@ -223,6 +225,7 @@ impl EvalOptions {
             window: WindowConfig::default(),
             confidence_threshold: EVAL_CONFIDENCE_THRESHOLD,
             discovery: None,
+            ego_length: EgoLength::default(),
         }
     }
 }
@@ -839,6 +842,7 @@ fn evaluate_loaded(
                 point_filter: crate::out::ConfidenceFilter::AtLeast(options.confidence_threshold),
                 rigid_rig,
                 ego_gain,
+                ego_length: options.ego_length,
                 discovery: setting_discovery,
                 ..Default::default()
             };
@@ -1148,6 +1152,7 @@ pub fn run_cli(
     predictor: PredictorChoice,
     confidence_threshold: f32,
     discovery: Option<DiscoveryConfig>,
+    ego_length: EgoLength,
     json: bool,
 ) -> Result<(), EvalError> {
     crate::model::tune_allocator();
@@ -1178,6 +1183,7 @@ pub fn run_cli(
     let mut options = EvalOptions::new(all, predictor);
     options.confidence_threshold = confidence_threshold;
     options.discovery = discovery;
+    options.ego_length = ego_length;
     let report = evaluate_loaded(&options, predictors, |line| tracing::info!("{line}"))?;
     if json {
         let text = serde_json::to_string_pretty(&report)

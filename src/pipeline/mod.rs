@@ -9,6 +9,7 @@ pub mod calibration;
 pub mod decode;
 pub mod ego_gain;
 pub mod estimated_rig;
+pub mod photometric;
 pub mod predict;
 pub mod rigid;
 #[cfg(test)]
@@ -70,9 +71,25 @@ pub struct ProcessOptions {
     pub rigid_rig: RigidRig,
     /// How far the fused rig trajectory is stretched (the model directory's `ego_gain.json`).
     pub ego_gain: EgoGain,
+    /// Whether each calibrated window's trajectory length is chosen from its images.
+    pub ego_length: EgoLength,
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
     pub discovery: DiscoveryConfig,
+}
+
+/// How long a calibrated window's fused rig trajectory is made (its
+/// direction is the model's).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EgoLength {
+    /// The stretch that makes frames of different timesteps agree best in
+    /// the images (`photometric::best_stretch`), per window; the model's
+    /// ego gain where the images do not settle it.
+    #[default]
+    Images,
+    /// The model's ego gain alone (`ego_gain.json`).
+    Gain,
 }
 
 /// How the cameras of one timestep are tied together.
@@ -145,6 +162,12 @@ pub struct ProcessReport {
     pub estimated_rig_frames: u64,
     /// The stretch of the fused rig trajectories (`EgoGain`).
     pub ego_gain: EgoGain,
+    /// How calibrated windows' trajectory lengths were chosen.
+    pub ego_length: EgoLength,
+    /// Calibrated windows whose trajectory length the images chose (the rest used the gain).
+    pub photometric_windows: usize,
+    /// The median of those windows' stretches.
+    pub photometric_stretch_median: Option<f64>,
     /// Whether poses and points are in metres (from the rig calibration) or up to scale.
     pub metric: bool,
     pub scale_note: String,
@@ -342,6 +365,8 @@ pub fn process_scanned_with_sink(
         discovery: (!metadata.rig).then(|| RigDiscovery::new(options.discovery.clone())),
         rigid_rig: options.rigid_rig,
         ego_gain: options.ego_gain.clone(),
+        ego_length: options.ego_length,
+        photometric_stretches: Vec::new(),
         rig_fused_frames: 0,
         estimated_rig_frames: 0,
     };
@@ -444,6 +469,11 @@ pub fn process_scanned_with_sink(
         rig_fused_frames: state.rig_fused_frames,
         estimated_rig_frames: state.estimated_rig_frames,
         ego_gain: options.ego_gain.clone(),
+        ego_length: options.ego_length,
+        photometric_windows: state.photometric_stretches.len(),
+        photometric_stretch_median: crate::util::stats::median(
+            state.photometric_stretches.iter().copied(),
+        ),
         metric,
         scale_note,
         alignment: state.alignment,
@@ -583,6 +613,9 @@ struct RunState {
     discovery: Option<RigDiscovery>,
     rigid_rig: RigidRig,
     ego_gain: EgoGain,
+    ego_length: EgoLength,
+    /// Per calibrated window whose trajectory length the images chose, that stretch.
+    photometric_stretches: Vec<f64>,
     /// Frames placed from a fused rig pose.
     rig_fused_frames: u64,
     /// Frames placed from an estimated rig (no calibration).
@@ -611,9 +644,15 @@ impl RunState {
         let clock = Instant::now();
         let mut cameras = decode_window(window, &predictions, rig)?;
         if self.rigid_rig != RigidRig::Off {
-            let fused = rigid::fuse_rig_timesteps(&mut cameras, window, self.ego_gain.calibrated);
-            self.rig_fused_frames += fused as u64;
-            if fused == 0 && self.rigid_rig == RigidRig::Estimated {
+            let fused = rigid::fuse_rig_timesteps(
+                &mut cameras,
+                window,
+                self.ego_gain.calibrated,
+                self.ego_length == EgoLength::Images && predictor.predicts_depth(),
+            );
+            self.rig_fused_frames += fused.frames as u64;
+            self.photometric_stretches.extend(fused.photometric_stretch);
+            if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
                 self.estimated_rig_frames +=
                     estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated)
                         as u64;

@@ -19,6 +19,11 @@ pub trait WindowPredictor {
     fn name(&self) -> String;
     fn config(&self) -> &ModelConfig;
     fn predict(&mut self, window: &RigWindow) -> Result<Vec<FramePrediction>, PipelineError>;
+    /// Whether the pointmap is the scene's depth, so that frames can be
+    /// compared through it (`EgoLength::Images`).
+    fn predicts_depth(&self) -> bool {
+        true
+    }
 }
 
 /// The Rig3R network.
@@ -167,6 +172,11 @@ impl GroundTruthPredictor {
 impl WindowPredictor for GroundTruthPredictor {
     fn name(&self) -> String {
         "ground-truth raymaps (test double)".into()
+    }
+
+    /// Its points sit one unit along each ray, not on the scene.
+    fn predicts_depth(&self) -> bool {
+        false
     }
 
     fn config(&self) -> &ModelConfig {

@@ -16,18 +16,28 @@ use crate::rig::RigWindow;
 use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
+use super::photometric::{best_stretch, PhotoView, PosedFrames};
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
 /// Only frames whose rig raymap the model was given and whose metric
 /// mounting is known take part, and only in a metric window (the mounting
-/// is in metres). Returns how many frames were re-placed.
+/// is in metres).
 ///
-/// `ego_gain` stretches the fused rig trajectory about the reference frame's
-/// timestep (1 leaves it): a model's measured shrink of the ego motion
-/// (`EgoGain`).
-pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow, ego_gain: f64) -> usize {
+/// The fused rig trajectory is stretched about the reference frame's
+/// timestep: with `photometric`, by the stretch that makes the window's
+/// frames of different timesteps agree best in the images
+/// (`photometric::best_stretch`; the calibration's intrinsics, which the
+/// model was given with the rig); else, or where the images do not settle
+/// it, by `ego_gain`, a model's measured shrink of the ego motion
+/// (`EgoGain`; 1 leaves it).
+pub fn fuse_rig_timesteps(
+    cameras: &mut WindowCameras,
+    window: &RigWindow,
+    ego_gain: f64,
+    photometric: bool,
+) -> Placement {
     if !cameras.metric {
-        return 0;
+        return Placement::default();
     }
     let mounting: BTreeMap<(usize, usize), Isometry3<f64>> = window
         .frames
@@ -35,7 +45,40 @@ pub fn fuse_rig_timesteps(cameras: &mut WindowCameras, window: &RigWindow, ego_g
         .filter(|f| f.metadata.rig_raymap.is_some())
         .filter_map(|f| Some(((f.timestep, f.camera), f.ref_from_cam_rig?)))
         .collect();
-    place_from_rig(&mut cameras.frames, &mounting, ego_gain)
+    // The calibration's intrinsics: the model was given them with the rig.
+    let views: Option<Vec<Option<PhotoView>>> = photometric.then(|| {
+        cameras
+            .frames
+            .iter()
+            .map(|decoded| {
+                let frame = window
+                    .frames
+                    .iter()
+                    .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)?;
+                PhotoView::new(frame, decoded, frame.model_intrinsics.clone()?)
+            })
+            .collect()
+    });
+    place_from_rig(&mut cameras.frames, &mounting, ego_gain, views.as_deref())
+}
+
+/// The members' poses with the trajectory stretched by `stretch` about
+/// `anchor`, for the photometric choice.
+fn stretched_poses(groups: &[RigTimestep], anchor: Vector3<f64>, stretch: f64) -> PosedFrames {
+    let mut poses = Vec::new();
+    for (g, group) in groups.iter().enumerate() {
+        let position = anchor + (group.position - anchor) * stretch;
+        let velocity = group.velocity * stretch;
+        for ((index, rig_from_cam), (t, _)) in group.members.iter().zip(&group.estimates) {
+            let dt = t - group.time;
+            let ref_from_rig = Isometry3::from_parts(
+                Translation3::from(position + velocity * dt),
+                group.rotation * UnitQuaternion::from_scaled_axis(group.omega * dt),
+            );
+            poses.push((g, *index, ref_from_rig * rig_from_cam));
+        }
+    }
+    poses
 }
 
 /// `fuse_rig_timesteps` on decoded frames, with each taking part frame's
@@ -51,7 +94,8 @@ fn place_from_rig(
     frames: &mut [DecodedFrame],
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
     ego_gain: f64,
-) -> usize {
+    views: Option<&[Option<PhotoView>]>,
+) -> Placement {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
     let mut timesteps: BTreeMap<usize, Vec<(usize, Isometry3<f64>)>> = BTreeMap::new();
     for (index, frame) in frames.iter().enumerate() {
@@ -138,26 +182,36 @@ fn place_from_rig(
         .find(|g| g.members.iter().any(|(index, _)| *index == 0))
         .or(groups.first())
         .map(|g| g.position);
-    if let Some(anchor) = anchor.filter(|_| ego_gain != 1.0) {
-        for group in &mut groups {
-            group.position = anchor + (group.position - anchor) * ego_gain;
-            group.velocity *= ego_gain;
-        }
+    let photometric = match (views, anchor) {
+        (Some(views), Some(anchor)) if groups.len() > 1 => best_stretch(
+            |stretch| stretched_poses(&groups, anchor, stretch),
+            views,
+            ego_gain,
+        ),
+        _ => None,
+    };
+    let Some(anchor) = anchor else {
+        return Placement::default();
+    };
+    let stretch = photometric.unwrap_or(ego_gain);
+    let poses = stretched_poses(&groups, anchor, stretch);
+    for (_, index, ref_from_cam) in &poses {
+        move_frame(&mut frames[*index], *ref_from_cam);
     }
-    let mut placed = 0;
-    for group in &groups {
-        let turn = |dt: f64| UnitQuaternion::from_scaled_axis(group.omega * dt);
-        for ((index, rig_from_cam), (t, _)) in group.members.iter().zip(&group.estimates) {
-            let dt = t - group.time;
-            let ref_from_rig = Isometry3::from_parts(
-                Translation3::from(group.position + group.velocity * dt),
-                group.rotation * turn(dt),
-            );
-            move_frame(&mut frames[*index], ref_from_rig * rig_from_cam);
-            placed += 1;
-        }
+    Placement {
+        frames: poses.len(),
+        photometric_stretch: photometric,
     }
-    placed
+}
+
+/// What `fuse_rig_timesteps` did to a window.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Placement {
+    /// Frames placed from their timestep's fused rig pose.
+    pub frames: usize,
+    /// The trajectory's stretch, where the images chose it (else the ego
+    /// gain was used).
+    pub photometric_stretch: Option<f64>,
 }
 
 /// Gives a frame a new pose. The pointmap is predicted in the window's
@@ -279,7 +333,7 @@ mod tests {
         // A camera without mounting keeps its own estimate.
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
-        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 8);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0, None).frames, 8);
         assert_eq!(frames[8].ref_from_cam, loner);
         for f in &frames[..8] {
             let expected = ref_from_rig[f.timestep] * rig_from_cam[f.camera];
@@ -318,7 +372,7 @@ mod tests {
             }
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(place_from_rig(&mut frames, &mounting, 2.0), 6);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 2.0, None).frames, 6);
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
             (a.translation.vector - b.translation.vector).norm()
         };
@@ -360,7 +414,7 @@ mod tests {
             }
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 12);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0, None).frames, 12);
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
     }
 
@@ -391,7 +445,7 @@ mod tests {
             ((0, 0), Isometry3::identity()),
             ((1, 0), Isometry3::identity()),
         ]);
-        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0), 0);
+        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0, None).frames, 0);
         assert_eq!(frames[0].ref_from_cam, own);
     }
 }

@@ -1,0 +1,432 @@
+//! Photometric agreement between the frames of one window under candidate
+//! poses: each frame's points (the model's depth, in its own camera) are
+//! carried into another frame of a different timestep and the two images are
+//! compared there by normalized cross-correlation.
+//!
+//! `rigid` uses it to choose how far the fused rig moves between timesteps:
+//! the small models get the direction of the ego motion right and its
+//! length wrong (model cards, "How the predicted ego motion follows the true
+//! one"), and the length is one number the images can settle.
+
+use nalgebra::{Isometry3, Point3, Vector3};
+use rayon::prelude::*;
+
+use super::decode::DecodedFrame;
+use crate::camera::Intrinsics;
+use crate::rig::WindowFrame;
+
+/// Fewest compared pixels for a pair to count: below this the correlation is
+/// noise.
+const MIN_PAIR_PIXELS: usize = 64;
+
+/// Every this many pixels in x and y carries its point into the other frame:
+/// a quarter of a 64x64 frame's pixels is still ~1000 per pair, plenty for a
+/// correlation, at a quarter of the cost.
+const POINT_STRIDE: usize = 2;
+
+/// One frame as the comparison needs it, at model resolution.
+#[derive(Debug, Clone)]
+pub struct PhotoView {
+    width: usize,
+    height: usize,
+    /// Grey level per pixel (mean of RGB), 0 in the padding.
+    gray: Vec<f32>,
+    valid: Vec<bool>,
+    intrinsics: Intrinsics,
+    /// The frame's points in its own camera (metres when the window is
+    /// metric), with the grey level of their pixel.
+    points: Vec<(Vector3<f64>, f32)>,
+}
+
+impl PhotoView {
+    /// The view of a decoded frame, before it is moved: its points are then
+    /// the model's depth in the model's own camera. `intrinsics` are at
+    /// model resolution. None when the frame's sizes disagree.
+    pub fn new(
+        frame: &WindowFrame,
+        decoded: &DecodedFrame,
+        intrinsics: Intrinsics,
+    ) -> Option<PhotoView> {
+        let (width, height) = (
+            frame.colors.width() as usize,
+            frame.colors.height() as usize,
+        );
+        let pixels = width * height;
+        if frame.valid.len() != pixels || frame.image.len() != 3 * pixels {
+            return None;
+        }
+        let gray: Vec<f32> = (0..pixels)
+            .map(|i| (frame.image[i] + frame.image[pixels + i] + frame.image[2 * pixels + i]) / 3.0)
+            .collect();
+        let valid: Vec<bool> = frame.valid.iter().map(|&v| v > 0).collect();
+        // decode_window keeps one point per valid pixel, in raster order.
+        let valid_pixels: Vec<usize> = (0..pixels).filter(|&i| valid[i]).collect();
+        if valid_pixels.len() != decoded.points_cam.len() {
+            return None;
+        }
+        let points = valid_pixels
+            .iter()
+            .zip(&decoded.points_cam)
+            .filter(|(&i, _)| (i % width) % POINT_STRIDE == 0 && (i / width) % POINT_STRIDE == 0)
+            .filter(|(_, p)| p.iter().all(|c| c.is_finite()))
+            .map(|(&i, p)| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64), gray[i]))
+            .collect();
+        Some(PhotoView {
+            width,
+            height,
+            gray,
+            valid,
+            intrinsics,
+            points,
+        })
+    }
+
+    /// Bilinear grey level at continuous pixel coordinates (pixel centres at
+    /// +0.5); None where any of the four neighbours is padding or off the image.
+    fn sample(&self, x: f64, y: f64) -> Option<f32> {
+        let (fx, fy) = (x - 0.5, y - 0.5);
+        if !(fx >= 0.0 && fy >= 0.0) {
+            return None;
+        }
+        let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
+        if x0 + 1 >= self.width || y0 + 1 >= self.height {
+            return None;
+        }
+        let (ax, ay) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
+        let at = |u: usize, v: usize| {
+            let i = v * self.width + u;
+            self.valid[i].then_some(self.gray[i])
+        };
+        let (g00, g10) = (at(x0, y0)?, at(x0 + 1, y0)?);
+        let (g01, g11) = (at(x0, y0 + 1)?, at(x0 + 1, y0 + 1)?);
+        let top = g00 + (g10 - g00) * ax;
+        let bottom = g01 + (g11 - g01) * ax;
+        Some(top + (bottom - top) * ay)
+    }
+}
+
+/// Agreement of one frame pair: pixels compared and their correlation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PairScore {
+    pub pixels: usize,
+    pub correlation: f64,
+}
+
+/// Carries `a`'s points into `b` (both posed in the window's frame) and
+/// correlates the grey levels. None when too few points land on `b` or
+/// either side is flat.
+pub fn pair_score(
+    a: &PhotoView,
+    ref_from_a: &Isometry3<f64>,
+    b: &PhotoView,
+    ref_from_b: &Isometry3<f64>,
+) -> Option<PairScore> {
+    let b_from_a = ref_from_b.inverse() * ref_from_a;
+    let (mut n, mut sa, mut sb, mut saa, mut sbb, mut sab) = (0usize, 0.0, 0.0, 0.0, 0.0, 0.0);
+    for (p, grey_a) in &a.points {
+        let in_b = b_from_a * Point3::from(*p);
+        let Some((x, y)) = b.intrinsics.project(&in_b.coords) else {
+            continue;
+        };
+        let Some(grey_b) = b.sample(x, y) else {
+            continue;
+        };
+        let (ga, gb) = (*grey_a as f64, grey_b as f64);
+        n += 1;
+        sa += ga;
+        sb += gb;
+        saa += ga * ga;
+        sbb += gb * gb;
+        sab += ga * gb;
+    }
+    if n < MIN_PAIR_PIXELS {
+        return None;
+    }
+    let count = n as f64;
+    let var_a = saa / count - (sa / count).powi(2);
+    let var_b = sbb / count - (sb / count).powi(2);
+    let cov = sab / count - sa * sb / (count * count);
+    if var_a <= 1e-8 || var_b <= 1e-8 {
+        return None;
+    }
+    Some(PairScore {
+        pixels: n,
+        correlation: cov / (var_a * var_b).sqrt(),
+    })
+}
+
+/// Pixel-weighted mean of `1 - correlation` over the scored pairs, and how
+/// many pixels were compared; None when no pair scored.
+pub fn mean_dissimilarity(scores: impl IntoIterator<Item = PairScore>) -> Option<(f64, usize)> {
+    let (mut weighted, mut pixels) = (0.0, 0usize);
+    for score in scores {
+        weighted += (1.0 - score.correlation) * score.pixels as f64;
+        pixels += score.pixels;
+    }
+    (pixels > 0).then(|| (weighted / pixels as f64, pixels))
+}
+
+/// Posed frames of a window for one candidate: (timestep, index into the
+/// views, ref_from_cam). Only frames of different timesteps are compared.
+pub type PosedFrames = Vec<(usize, usize, Isometry3<f64>)>;
+
+/// The coarse candidates of a window's trajectory stretch: the model's ego
+/// gain times 2^(k/4), from a quarter of it to 8 times it (the gain is the
+/// model's typical shrink; one window's can be far from it, model cards,
+/// "Ego gain"). The minimum is then refined at an eighth of an octave.
+fn coarse_stretches(ego_gain: f64) -> Vec<f64> {
+    (-8..=12)
+        .map(|k| ego_gain * 2f64.powf(k as f64 / 4.0))
+        .collect()
+}
+
+/// Half the spacing of `coarse_stretches`, as a factor.
+const FINE_STEP: f64 = 1.090_507_732_665_257_7; // 2^(1/8)
+
+/// Dissimilarity of all pairs of frames of different timesteps, both ways;
+/// None when no pair scored.
+fn window_dissimilarity(poses: &PosedFrames, views: &[Option<PhotoView>]) -> Option<f64> {
+    let mut scores = Vec::new();
+    for (i, (timestep_a, index_a, pose_a)) in poses.iter().enumerate() {
+        for (timestep_b, index_b, pose_b) in &poses[i + 1..] {
+            if timestep_a == timestep_b {
+                continue;
+            }
+            let (Some(Some(a)), Some(Some(b))) = (views.get(*index_a), views.get(*index_b)) else {
+                continue;
+            };
+            scores.extend(pair_score(a, pose_a, b, pose_b));
+            scores.extend(pair_score(b, pose_b, a, pose_a));
+        }
+    }
+    mean_dissimilarity(scores).map(|(cost, _)| cost)
+}
+
+/// The stretch of the window's trajectory whose poses (`poses_at(stretch)`)
+/// make frames of different timesteps agree best in the images. None when
+/// some candidate cannot be scored or the curve has no clear interior
+/// minimum (a trajectory that barely moves, which no stretch changes).
+pub fn best_stretch(
+    poses_at: impl Fn(f64) -> PosedFrames + Sync,
+    views: &[Option<PhotoView>],
+    ego_gain: f64,
+) -> Option<f64> {
+    let score = |stretches: &[f64]| -> Option<Vec<(f64, f64)>> {
+        let costs: Vec<Option<f64>> = stretches
+            .par_iter()
+            .map(|&stretch| window_dissimilarity(&poses_at(stretch), views))
+            .collect();
+        // A candidate without a score would make the curve's shape a lie.
+        stretches
+            .iter()
+            .zip(costs)
+            .map(|(&stretch, cost)| Some((stretch, cost?)))
+            .collect()
+    };
+    let coarse = score(&coarse_stretches(ego_gain))?;
+    tracing::debug!(
+        "photometric curve {}",
+        coarse
+            .iter()
+            .map(|(s, c)| format!("{s:.2}:{c:.4}"))
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
+    let k = interior_minimum(&coarse)?;
+    let centre = coarse[k].0;
+    let fine = score(&[centre / FINE_STEP, centre * FINE_STEP])?;
+    let around = [coarse[k - 1], fine[0], coarse[k], fine[1], coarse[k + 1]];
+    // The lowest of these is never an end: the ends are coarse points no lower than coarse[k].
+    let j = (1..4)
+        .min_by(|&a, &b| around[a].1.total_cmp(&around[b].1))
+        .unwrap_or(2);
+    Some(parabola_vertex(around[j - 1], around[j], around[j + 1]))
+}
+
+/// Least photometric dissimilarity this far below both ends of the curve
+/// counts as a minimum; a flatter curve (a trajectory that barely moves, so
+/// stretching it changes nothing) leaves the stretch to the ego gain.
+const MIN_CURVE_DEPTH: f64 = 0.005;
+
+/// Index of the curve's minimum when it is interior and at least
+/// `MIN_CURVE_DEPTH` below both ends.
+fn interior_minimum(curve: &[(f64, f64)]) -> Option<usize> {
+    let (k, &(_, lowest)) = curve
+        .iter()
+        .enumerate()
+        .min_by(|a, b| a.1 .1.total_cmp(&b.1 .1))?;
+    if k == 0 || k + 1 == curve.len() {
+        return None;
+    }
+    let ends = curve[0].1.min(curve[curve.len() - 1].1);
+    (ends - lowest >= MIN_CURVE_DEPTH).then_some(k)
+}
+
+/// The stretch at the vertex of the parabola through three (stretch, cost)
+/// points in log stretch, kept between the outer two; the middle one's
+/// stretch where they do not bend upwards.
+fn parabola_vertex(left: (f64, f64), middle: (f64, f64), right: (f64, f64)) -> f64 {
+    let (x0, x1, x2) = (left.0.ln(), middle.0.ln(), right.0.ln());
+    let (y0, y1, y2) = (left.1, middle.1, right.1);
+    let denominator = (x0 - x1) * (x0 - x2) * (x1 - x2);
+    let a = (x2 * (y1 - y0) + x1 * (y0 - y2) + x0 * (y2 - y1)) / denominator;
+    let b = (x2 * x2 * (y0 - y1) + x1 * x1 * (y2 - y0) + x0 * x0 * (y1 - y2)) / denominator;
+    let vertex = if a > 0.0 && a.is_finite() {
+        -b / (2.0 * a)
+    } else {
+        x1
+    };
+    vertex.clamp(x0, x2).exp()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use nalgebra::Translation3;
+
+    const SIZE: usize = 64;
+    /// Depth of the textured wall the test cameras look at (metres).
+    const WALL_Z: f64 = 12.0;
+
+    fn intrinsics() -> Intrinsics {
+        Intrinsics::centered(SIZE as u32, SIZE as u32, 40.0, 40.0)
+    }
+
+    /// Grey level of the wall at (x, y): smooth, so bilinear sampling is
+    /// close to exact, and not periodic within the views.
+    fn texture(x: f64, y: f64) -> f32 {
+        (0.5 + 0.2 * (1.3 * x).sin() + 0.2 * (0.9 * y + 0.4 * x).cos() + 0.1 * (0.31 * x * y).sin())
+            as f32
+    }
+
+    /// A camera at `centre` (no rotation) looking at the wall z = WALL_Z.
+    fn wall_view(centre: Vector3<f64>) -> PhotoView {
+        let k = intrinsics();
+        let mut gray = Vec::with_capacity(SIZE * SIZE);
+        let mut points = Vec::new();
+        for v in 0..SIZE {
+            for u in 0..SIZE {
+                let ray = k.ray_at(u as f64 + 0.5, v as f64 + 0.5);
+                let local = ray * ((WALL_Z - centre.z) / ray.z);
+                let world = centre + local;
+                let grey = texture(world.x, world.y);
+                gray.push(grey);
+                if u % POINT_STRIDE == 0 && v % POINT_STRIDE == 0 {
+                    points.push((local, grey));
+                }
+            }
+        }
+        PhotoView {
+            width: SIZE,
+            height: SIZE,
+            gray,
+            valid: vec![true; SIZE * SIZE],
+            intrinsics: k,
+            points,
+        }
+    }
+
+    /// Frames at `true_centres` (one per timestep), posed by `predicted`
+    /// centres stretched about the first: what `best_stretch` sees.
+    fn stretch_for(true_centres: &[Vector3<f64>], predicted: &[Vector3<f64>]) -> Option<f64> {
+        let views: Vec<Option<PhotoView>> =
+            true_centres.iter().map(|c| Some(wall_view(*c))).collect();
+        let anchor = predicted[0];
+        let poses_at = |stretch: f64| -> PosedFrames {
+            predicted
+                .iter()
+                .enumerate()
+                .map(|(t, c)| {
+                    let position = anchor + (c - anchor) * stretch;
+                    (
+                        t,
+                        t,
+                        Isometry3::from_parts(Translation3::from(position), Default::default()),
+                    )
+                })
+                .collect()
+        };
+        best_stretch(poses_at, &views, 1.0)
+    }
+
+    #[test]
+    fn a_frame_compared_with_itself_correlates_fully() {
+        let view = wall_view(Vector3::zeros());
+        let pose = Isometry3::identity();
+        let score = pair_score(&view, &pose, &view, &pose).expect("scored");
+        // Points on the image's first row and column may round off it.
+        let points = (SIZE / POINT_STRIDE).pow(2);
+        assert!(
+            score.pixels * 10 >= points * 9,
+            "{} of {points}",
+            score.pixels
+        );
+        assert!(score.correlation > 0.999, "{}", score.correlation);
+    }
+
+    #[test]
+    fn a_shrunk_sideways_trajectory_is_stretched_back() {
+        // The cameras move 1.2 m per timestep along the wall; the "model" says 0.6.
+        let truth: Vec<Vector3<f64>> = (0..4)
+            .map(|t| Vector3::new(1.2 * t as f64, 0.0, 0.0))
+            .collect();
+        let predicted: Vec<Vector3<f64>> = truth.iter().map(|c| c * 0.5).collect();
+        let stretch = stretch_for(&truth, &predicted).expect("a clear minimum");
+        assert!((stretch - 2.0).abs() < 0.06, "stretch {stretch}");
+    }
+
+    #[test]
+    fn an_overshot_forward_trajectory_is_shrunk_back() {
+        // Towards the wall, 1.5 m per timestep; the "model" says 3 m.
+        let truth: Vec<Vector3<f64>> = (0..3)
+            .map(|t| Vector3::new(0.0, 0.0, 1.5 * t as f64))
+            .collect();
+        let predicted: Vec<Vector3<f64>> = truth.iter().map(|c| c * 2.0).collect();
+        let stretch = stretch_for(&truth, &predicted).expect("a clear minimum");
+        assert!((stretch - 0.5).abs() < 0.02, "stretch {stretch}");
+    }
+
+    #[test]
+    fn a_trajectory_that_does_not_move_leaves_the_stretch_to_the_gain() {
+        // The rig truly moves, but the "model" puts every timestep at the
+        // anchor: no stretch changes the poses, so the curve is flat.
+        let truth: Vec<Vector3<f64>> = (0..3)
+            .map(|t| Vector3::new(1.0 * t as f64, 0.0, 0.0))
+            .collect();
+        let predicted = vec![Vector3::zeros(); 3];
+        assert_eq!(stretch_for(&truth, &predicted), None);
+    }
+
+    #[test]
+    fn frames_without_a_view_or_overlap_give_no_stretch() {
+        let truth: Vec<Vector3<f64>> = (0..3)
+            .map(|t| Vector3::new(1.0 * t as f64, 0.0, 0.0))
+            .collect();
+        let views: Vec<Option<PhotoView>> = vec![None, None, None];
+        let poses_at = |_: f64| -> PosedFrames {
+            truth
+                .iter()
+                .enumerate()
+                .map(|(t, c)| {
+                    (
+                        t,
+                        t,
+                        Isometry3::from_parts(Translation3::from(*c), Default::default()),
+                    )
+                })
+                .collect()
+        };
+        assert_eq!(best_stretch(poses_at, &views, 1.0), None);
+    }
+
+    #[test]
+    fn the_parabola_finds_the_vertex_between_samples() {
+        // cost = (ln s - ln 1.7)^2 sampled at 1.5, 1.6, 2.0.
+        let cost = |s: f64| (s.ln() - 1.7f64.ln()).powi(2);
+        let at = |s: f64| (s, cost(s));
+        let vertex = parabola_vertex(at(1.5), at(1.6), at(2.0));
+        assert!((vertex - 1.7).abs() < 1e-9, "{vertex}");
+        // Not bending upwards: the middle sample.
+        assert_eq!(parabola_vertex((1.0, 0.0), (2.0, 1.0), (4.0, 0.0)), 2.0);
+    }
+}
