@@ -5,7 +5,8 @@
 //! targets, and the ego gains that divide its shrink of the ego motion out
 //! (the model cards' ego-motion diagnosis, and their `ego_gain.json`), and
 //! how the predicted ego motion follows the true one (frame pairs of
-//! different timesteps binned by their true distance over the rig's size):
+//! different timesteps binned by their true distance over the rig's size).
+//!
 //! It also prints the two terms of each raymap loss (direction and centre
 //! errors, before beta), and the ego motion of centres refitted to the
 //! model's own pointmap (each frame's centre scaled so that its points lie on

@@ -30,11 +30,12 @@ enum Encoding {
 /// How long a calibrated window's fused trajectory is made.
 #[derive(Clone, Copy, ValueEnum)]
 enum EgoLengthArg {
-    /// Per window, the stretch that makes its frames of different timesteps agree best in the
-    /// images; the model's ego_gain.json where the images do not settle it
-    Images,
-    /// The model's ego_gain.json alone
+    /// The model's ego_gain.json, the same for every window (the better poses held out)
     Gain,
+    /// Per window, the stretch that makes its frames of different timesteps agree best in the
+    /// images through the model's depth (trajectory and points agree: sharper clouds); the
+    /// gain where the images do not settle it
+    Images,
 }
 
 impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
@@ -145,7 +146,7 @@ enum Command {
         no_rigid_rig: bool,
         /// How long each calibrated window's fused rig trajectory is made (its direction is the
         /// model's).
-        #[arg(long, value_enum, default_value = "images")]
+        #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
         /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
@@ -190,7 +191,7 @@ enum Command {
         discovery: Option<PathBuf>,
         /// How long each calibrated window's fused rig trajectory is made (its direction is the
         /// model's).
-        #[arg(long, value_enum, default_value = "images")]
+        #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
         /// Print JSON for machines.
         #[arg(long)]

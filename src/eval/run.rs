@@ -291,6 +291,8 @@ pub struct EvalReport {
     pub total_s: f64,
     /// Points with confidence below this were left out of the pointmap table.
     pub point_confidence_threshold: f32,
+    /// How calibrated windows' trajectory lengths were chosen.
+    pub ego_length: EgoLength,
 }
 
 /// One run of the pipeline per held-out log: which metadata the model gets
@@ -990,6 +992,7 @@ fn evaluate_loaded(
         notes,
         total_s: started.elapsed().as_secs_f64(),
         point_confidence_threshold: options.confidence_threshold,
+        ego_length: options.ego_length,
     })
 }
 
@@ -1021,6 +1024,12 @@ impl fmt::Display for EvalReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "predictor: {}", self.predictor)?;
         writeln!(f, "logs: {}", self.logs.len())?;
+        if self.ego_length == EgoLength::Images {
+            writeln!(
+                f,
+                "calibrated trajectories: length chosen per window from the images (--ego-length images)"
+            )?;
+        }
         writeln!(f)?;
         writeln!(
             f,

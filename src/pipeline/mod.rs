@@ -83,13 +83,16 @@ pub struct ProcessOptions {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum EgoLength {
-    /// The stretch that makes frames of different timesteps agree best in
-    /// the images (`photometric::best_stretch`), per window; the model's
-    /// ego gain where the images do not settle it.
+    /// The model's ego gain (`ego_gain.json`), the same for every window.
     #[default]
-    Images,
-    /// The model's ego gain alone (`ego_gain.json`).
     Gain,
+    /// Per window, the stretch that makes frames of different timesteps
+    /// agree best in the images through the model's depth
+    /// (`photometric::best_stretch`); the ego gain where the images do not
+    /// settle it. The trajectory then agrees with the points (sharper
+    /// clouds), but inherits the model's depth scale error: on the held-out
+    /// set its poses score lower than the gain's (docs/design-notes.md).
+    Images,
 }
 
 /// How the cameras of one timestep are tied together.
