@@ -7,7 +7,7 @@ use std::path::Path;
 
 use rig3r::eval::run::{evaluate, held_out_set, EvalOptions, LogRole, PredictorChoice};
 use rig3r::model::Rig3r;
-use rig3r::pipeline::{process, ModelPredictor, ProcessOptions};
+use rig3r::pipeline::{process, EgoGain, EgoLength, ModelPredictor, ProcessOptions};
 use rig3r::synth::synthesize;
 
 fn model_dir() -> std::path::PathBuf {
@@ -172,6 +172,66 @@ fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
         "{kept} points kept, {dropped} dropped"
     );
     assert_eq!(output.metadata["point_confidence_filter"], "50%");
+}
+
+/// `--ego-length images` chooses each calibrated window's stretch from its
+/// images (within the candidates around the gain) and says so; the default
+/// uses the gain.
+#[test]
+fn ego_length_from_the_images_stretches_calibrated_windows_and_says_so() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 2.0,
+        lidar_hz: 0.0,
+        ..Default::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let run = |ego_length: EgoLength| {
+        let mut predictor = ModelPredictor {
+            model: Rig3r::load_dir(&model_dir(), &candle_core::Device::Cpu).expect("loads"),
+            name: "models/default".into(),
+        };
+        let options = ProcessOptions {
+            ego_gain: EgoGain::for_model_dir(&model_dir()).expect("ego_gain.json"),
+            ego_length,
+            ..Default::default()
+        };
+        let output = dir.path().join("out.mcap");
+        let report = process(&input, &output, &mut predictor, &options, |_, _| {}).unwrap();
+        let bytes = std::fs::read(&output).unwrap();
+        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+        let run_record = summary
+            .metadata_indexes
+            .iter()
+            .map(|index| mcap::read::metadata(&bytes, index).unwrap())
+            .find(|m| m.name == "rig3r.run")
+            .expect("rig3r.run metadata");
+        (report, run_record.metadata)
+    };
+    let (images, images_record) = run(EgoLength::Images);
+    let gain = images.ego_gain.calibrated;
+    assert!(images.metric && images.windows > 0);
+    assert!(
+        images.photometric_windows > 0 && images.photometric_windows <= images.windows,
+        "{} of {} windows",
+        images.photometric_windows,
+        images.windows
+    );
+    let median = images.photometric_stretch_median.expect("a median stretch");
+    assert!(
+        median >= gain / 4.0 && median <= gain * 8.0,
+        "stretch {median}, gain {gain}"
+    );
+    assert_eq!(images_record["ego_length"], "images");
+    assert_eq!(
+        images_record["photometric_windows"],
+        images.photometric_windows.to_string()
+    );
+    let (by_gain, gain_record) = run(EgoLength::Gain);
+    assert_eq!(by_gain.photometric_windows, 0);
+    assert_eq!(by_gain.photometric_stretch_median, None);
+    assert_eq!(gain_record["ego_length"], "gain");
 }
 
 #[test]

@@ -588,6 +588,18 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             "ego_gain_estimated".to_string(),
             report.ego_gain.estimated.to_string(),
         ),
+        (
+            "ego_length".to_string(),
+            match report.ego_length {
+                EgoLength::Gain => "gain",
+                EgoLength::Images => "images",
+            }
+            .to_string(),
+        ),
+        (
+            "photometric_windows".to_string(),
+            report.photometric_windows.to_string(),
+        ),
         ("metric".to_string(), report.metric.to_string()),
         ("scale_note".to_string(), report.scale_note.clone()),
         ("sync".to_string(), report.sync.join("; ")),

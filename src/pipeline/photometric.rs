@@ -85,13 +85,12 @@ impl PhotoView {
     /// +0.5); None where any of the four neighbours is padding or off the image.
     fn sample(&self, x: f64, y: f64) -> Option<f32> {
         let (fx, fy) = (x - 0.5, y - 0.5);
-        if !(fx >= 0.0 && fy >= 0.0) {
+        // Also refuses NaN and infinities before they are cast to indices.
+        let inside = |f: f64, size: usize| f >= 0.0 && f < size.saturating_sub(1) as f64;
+        if !(inside(fx, self.width) && inside(fy, self.height)) {
             return None;
         }
         let (x0, y0) = (fx.floor() as usize, fy.floor() as usize);
-        if x0 + 1 >= self.width || y0 + 1 >= self.height {
-            return None;
-        }
         let (ax, ay) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
         let at = |u: usize, v: usize| {
             let i = v * self.width + u;
@@ -146,12 +145,14 @@ pub fn pair_score(
     let var_a = saa / count - (sa / count).powi(2);
     let var_b = sbb / count - (sb / count).powi(2);
     let cov = sab / count - sa * sb / (count * count);
-    if var_a <= 1e-8 || var_b <= 1e-8 {
+    // Also refuses NaN variances (a pose that is not finite).
+    if !(var_a > 1e-8 && var_b > 1e-8) {
         return None;
     }
-    Some(PairScore {
+    let correlation = cov / (var_a * var_b).sqrt();
+    correlation.is_finite().then_some(PairScore {
         pixels: n,
-        correlation: cov / (var_a * var_b).sqrt(),
+        correlation,
     })
 }
 
@@ -417,6 +418,22 @@ mod tests {
                 .collect()
         };
         assert_eq!(best_stretch(poses_at, &views, 1.0), None);
+    }
+
+    #[test]
+    fn samples_off_the_image_or_not_finite_are_refused() {
+        let view = wall_view(Vector3::zeros());
+        assert!(view.sample(32.0, 32.0).is_some());
+        for (x, y) in [
+            (f64::NAN, 10.0),
+            (f64::INFINITY, 10.0),
+            (10.0, f64::NEG_INFINITY),
+            (0.2, 10.0),
+            (SIZE as f64, 10.0),
+            (10.0, SIZE as f64 - 0.2),
+        ] {
+            assert_eq!(view.sample(x, y), None, "({x}, {y})");
+        }
     }
 
     #[test]
