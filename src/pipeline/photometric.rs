@@ -30,7 +30,7 @@ pub struct PhotoView {
     width: usize,
     height: usize,
     /// Grey level per pixel (mean of RGB), 0 in the padding.
-    gray: Vec<f32>,
+    grey: Vec<f32>,
     valid: Vec<bool>,
     intrinsics: Intrinsics,
     /// The frame's points in its own camera (metres when the window is
@@ -55,7 +55,7 @@ impl PhotoView {
         if frame.valid.len() != pixels || frame.image.len() != 3 * pixels {
             return None;
         }
-        let gray: Vec<f32> = (0..pixels)
+        let grey: Vec<f32> = (0..pixels)
             .map(|i| (frame.image[i] + frame.image[pixels + i] + frame.image[2 * pixels + i]) / 3.0)
             .collect();
         let valid: Vec<bool> = frame.valid.iter().map(|&v| v > 0).collect();
@@ -69,12 +69,12 @@ impl PhotoView {
             .zip(&decoded.points_cam)
             .filter(|(&i, _)| (i % width) % POINT_STRIDE == 0 && (i / width) % POINT_STRIDE == 0)
             .filter(|(_, p)| p.iter().all(|c| c.is_finite()))
-            .map(|(&i, p)| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64), gray[i]))
+            .map(|(&i, p)| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64), grey[i]))
             .collect();
         Some(PhotoView {
             width,
             height,
-            gray,
+            grey,
             valid,
             intrinsics,
             points,
@@ -94,7 +94,7 @@ impl PhotoView {
         let (ax, ay) = ((fx - x0 as f64) as f32, (fy - y0 as f64) as f32);
         let at = |u: usize, v: usize| {
             let i = v * self.width + u;
-            self.valid[i].then_some(self.gray[i])
+            self.valid[i].then_some(self.grey[i])
         };
         let (g00, g10) = (at(x0, y0)?, at(x0 + 1, y0)?);
         let (g01, g11) = (at(x0, y0 + 1)?, at(x0 + 1, y0 + 1)?);
@@ -303,7 +303,7 @@ mod tests {
     /// A camera at `centre` (no rotation) looking at the wall z = WALL_Z.
     fn wall_view(centre: Vector3<f64>) -> PhotoView {
         let k = intrinsics();
-        let mut gray = Vec::with_capacity(SIZE * SIZE);
+        let mut grey = Vec::with_capacity(SIZE * SIZE);
         let mut points = Vec::new();
         for v in 0..SIZE {
             for u in 0..SIZE {
@@ -311,7 +311,7 @@ mod tests {
                 let local = ray * ((WALL_Z - centre.z) / ray.z);
                 let world = centre + local;
                 let grey = texture(world.x, world.y);
-                gray.push(grey);
+                grey.push(grey);
                 if u % POINT_STRIDE == 0 && v % POINT_STRIDE == 0 {
                     points.push((local, grey));
                 }
@@ -320,7 +320,7 @@ mod tests {
         PhotoView {
             width: SIZE,
             height: SIZE,
-            gray,
+            grey,
             valid: vec![true; SIZE * SIZE],
             intrinsics: k,
             points,
