@@ -310,10 +310,10 @@ mod tests {
                 let ray = k.ray_at(u as f64 + 0.5, v as f64 + 0.5);
                 let local = ray * ((WALL_Z - centre.z) / ray.z);
                 let world = centre + local;
-                let grey = texture(world.x, world.y);
-                grey.push(grey);
+                let level = texture(world.x, world.y);
+                grey.push(level);
                 if u % POINT_STRIDE == 0 && v % POINT_STRIDE == 0 {
-                    points.push((local, grey));
+                    points.push((local, level));
                 }
             }
         }
