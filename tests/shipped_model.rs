@@ -126,6 +126,19 @@ fn eval_without_model_scores_each_row_with_the_model_process_picks() {
     );
 }
 
+/// The metadata record `name` of an MCAP file.
+fn mcap_metadata(path: &Path, name: &str) -> std::collections::BTreeMap<String, String> {
+    let bytes = std::fs::read(path).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
+    summary
+        .metadata_indexes
+        .iter()
+        .map(|index| mcap::read::metadata(&bytes, index).unwrap())
+        .find(|m| m.name == name)
+        .unwrap_or_else(|| panic!("{name} metadata"))
+        .metadata
+}
+
 #[test]
 fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
     let model =
@@ -156,22 +169,15 @@ fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
     assert!(report.metric);
     // The default point filter is relative, so the shipped model's clouds are
     // not empty whatever its confidence scale: about half of every frame's points.
-    let bytes = std::fs::read(dir.path().join("out.mcap")).unwrap();
-    let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-    let output = summary
-        .metadata_indexes
-        .iter()
-        .map(|index| mcap::read::metadata(&bytes, index).unwrap())
-        .find(|m| m.name == "rig3r.output")
-        .expect("rig3r.output metadata");
-    let count = |key: &str| -> f64 { output.metadata[key].parse().unwrap() };
+    let output = mcap_metadata(&dir.path().join("out.mcap"), "rig3r.output");
+    let count = |key: &str| -> f64 { output[key].parse().unwrap() };
     let (kept, dropped) = (count("points"), count("points_dropped"));
     let share = kept / (kept + dropped);
     assert!(
         (0.4..=0.75).contains(&share),
         "{kept} points kept, {dropped} dropped"
     );
-    assert_eq!(output.metadata["point_confidence_filter"], "50%");
+    assert_eq!(output["point_confidence_filter"], "50%");
 }
 
 /// `--ego-length images` chooses each calibrated window's stretch from its
@@ -199,15 +205,7 @@ fn ego_length_from_the_images_stretches_calibrated_windows_and_says_so() {
         };
         let output = dir.path().join("out.mcap");
         let report = process(&input, &output, &mut predictor, &options, |_, _| {}).unwrap();
-        let bytes = std::fs::read(&output).unwrap();
-        let summary = mcap::Summary::read(&bytes).unwrap().unwrap();
-        let run_record = summary
-            .metadata_indexes
-            .iter()
-            .map(|index| mcap::read::metadata(&bytes, index).unwrap())
-            .find(|m| m.name == "rig3r.run")
-            .expect("rig3r.run metadata");
-        (report, run_record.metadata)
+        (report, mcap_metadata(&output, "rig3r.run"))
     };
     let (images, images_record) = run(EgoLength::Images);
     let gain = images.ego_gain.calibrated;
