@@ -697,6 +697,18 @@ fn run(cli: Cli) -> Result<()> {
                     rig.units
                 );
             }
+            if run.ego_length == rig3r::pipeline::EgoLength::Images {
+                match run.photometric_stretch_median {
+                    Some(median) => println!(
+                        "trajectory length from the images in {} window(s): median stretch {median:.2} (the model's ego gain is {:.2})",
+                        run.photometric_windows, run.ego_gain.calibrated
+                    ),
+                    None => println!(
+                        "trajectory length: no calibrated window was settled by its images; the model's ego gain {:.2} was used",
+                        run.ego_gain.calibrated
+                    ),
+                }
+            }
             print_calibration_audit(&run.rig_calibration);
             for (stage, seconds, share) in run.times.shares() {
                 println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
