@@ -3,10 +3,13 @@
 //! carried into another frame of a different timestep and the two images are
 //! compared there by normalized cross-correlation.
 //!
-//! `rigid` uses it to choose how far the fused rig moves between timesteps:
-//! the small models get the direction of the ego motion right and its
-//! length wrong (model cards, "How the predicted ego motion follows the true
-//! one"), and the length is one number the images can settle.
+//! `rigid` uses it to choose how far the fused rig moves between timesteps
+//! (`process --ego-length images`): the small models get the direction of
+//! the ego motion right and its length wrong (model cards, "How the
+//! predicted ego motion follows the true one"), and the length is one number
+//! the images can settle, in the units of the model's depth. That depth's
+//! own scale error is left in, which is why this is not the default
+//! (docs/design-notes.md, "Trajectory length").
 
 use nalgebra::{Isometry3, Point3, Vector3};
 use rayon::prelude::*;
