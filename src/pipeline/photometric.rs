@@ -109,15 +109,15 @@ impl PhotoView {
 
 /// Agreement of one frame pair: pixels compared and their correlation.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct PairScore {
-    pub pixels: usize,
-    pub correlation: f64,
+struct PairScore {
+    pixels: usize,
+    correlation: f64,
 }
 
 /// Carries `a`'s points into `b` (both posed in the window's frame) and
 /// correlates the grey levels. None when too few points land on `b` or
 /// either side is flat.
-pub fn pair_score(
+fn pair_score(
     a: &PhotoView,
     ref_from_a: &Isometry3<f64>,
     b: &PhotoView,
@@ -159,15 +159,15 @@ pub fn pair_score(
     })
 }
 
-/// Pixel-weighted mean of `1 - correlation` over the scored pairs, and how
-/// many pixels were compared; None when no pair scored.
-pub fn mean_dissimilarity(scores: impl IntoIterator<Item = PairScore>) -> Option<(f64, usize)> {
+/// Pixel-weighted mean of `1 - correlation` over the scored pairs; None when
+/// no pair scored.
+fn mean_dissimilarity(scores: impl IntoIterator<Item = PairScore>) -> Option<f64> {
     let (mut weighted, mut pixels) = (0.0, 0usize);
     for score in scores {
         weighted += (1.0 - score.correlation) * score.pixels as f64;
         pixels += score.pixels;
     }
-    (pixels > 0).then(|| (weighted / pixels as f64, pixels))
+    (pixels > 0).then(|| weighted / pixels as f64)
 }
 
 /// Posed frames of a window for one candidate: (timestep, index into the
@@ -203,7 +203,7 @@ fn window_dissimilarity(poses: &PosedFrames, views: &[Option<PhotoView>]) -> Opt
             scores.extend(pair_score(b, pose_b, a, pose_a));
         }
     }
-    mean_dissimilarity(scores).map(|(cost, _)| cost)
+    mean_dissimilarity(scores)
 }
 
 /// The stretch of the window's trajectory whose poses (`poses_at(stretch)`)
@@ -244,7 +244,9 @@ pub fn best_stretch(
     let j = (1..4)
         .min_by(|&a, &b| around[a].1.total_cmp(&around[b].1))
         .unwrap_or(2);
-    Some(parabola_vertex(around[j - 1], around[j], around[j + 1]))
+    let stretch = parabola_vertex(around[j - 1], around[j], around[j + 1]);
+    tracing::debug!("photometric stretch {stretch:.3}");
+    Some(stretch)
 }
 
 /// Least photometric dissimilarity this far below both ends of the curve
@@ -402,7 +404,7 @@ mod tests {
     }
 
     #[test]
-    fn frames_without_a_view_or_overlap_give_no_stretch() {
+    fn frames_without_views_give_no_stretch() {
         let truth: Vec<Vector3<f64>> = (0..3)
             .map(|t| Vector3::new(1.0 * t as f64, 0.0, 0.0))
             .collect();
