@@ -36,6 +36,9 @@ enum EgoLengthArg {
     /// images through the model's depth (trajectory and points agree: sharper clouds); the
     /// gain where the images do not settle it
     Images,
+    /// As images, with the depth of a flat road at z = 0 of the log's base frame instead of the
+    /// model's (pixels looking down at the road only); needs a base frame on the road
+    Ground,
 }
 
 impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
@@ -43,6 +46,7 @@ impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
         match arg {
             EgoLengthArg::Images => rig3r::pipeline::EgoLength::Images,
             EgoLengthArg::Gain => rig3r::pipeline::EgoLength::Gain,
+            EgoLengthArg::Ground => rig3r::pipeline::EgoLength::Ground,
         }
     }
 }
@@ -148,6 +152,15 @@ enum Command {
         /// model's).
         #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
+        /// With --ego-length ground: height of the road in the log's base frame, metres (0: the
+        /// base frame is on the road, as base_footprint; -0.3 for a base_link 0.3 m up)
+        #[arg(
+            long,
+            value_name = "M",
+            default_value_t = 0.0,
+            allow_negative_numbers = true
+        )]
+        road_z: f64,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
         /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
         /// discovery.json or the defaults.
@@ -503,6 +516,7 @@ fn run(cli: Cli) -> Result<()> {
             confidence,
             no_rigid_rig,
             ego_length,
+            road_z,
             discovery,
             report,
             rrd,
@@ -584,6 +598,7 @@ fn run(cli: Cli) -> Result<()> {
                     rig3r::pipeline::RigidRig::Estimated
                 },
                 ego_length: ego_length.into(),
+                road_z_m: road_z,
                 ..Default::default()
             };
             // --discovery, else the model directory's discovery.json, else the defaults.
@@ -697,16 +712,27 @@ fn run(cli: Cli) -> Result<()> {
                     rig.units
                 );
             }
-            if run.ego_length == rig3r::pipeline::EgoLength::Images {
+            if run.ego_length != rig3r::pipeline::EgoLength::Gain {
+                let through = if run.ego_length == rig3r::pipeline::EgoLength::Ground {
+                    " of the road"
+                } else {
+                    ""
+                };
                 match run.photometric_stretch_median {
                     Some(median) => println!(
-                        "trajectory length from the images in {} window(s): median stretch {median:.2} (the model's ego gain is {:.2})",
+                        "trajectory length from the images{through} in {} window(s): median stretch {median:.2} (the model's ego gain is {:.2})",
                         run.photometric_windows, run.ego_gain.calibrated
                     ),
                     None => println!(
                         "trajectory length: no calibrated window was settled by its images; the model's ego gain {:.2} was used",
                         run.ego_gain.calibrated
                     ),
+                }
+                if let Some(median) = run.ground_depth_scale_median {
+                    println!(
+                        "points of {} window(s) scaled so the model's road lies at the calibrated camera heights: median factor {median:.2}",
+                        run.ground_scaled_windows
+                    );
                 }
             }
             print_calibration_audit(&run.rig_calibration);

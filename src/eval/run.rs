@@ -1024,11 +1024,16 @@ impl fmt::Display for EvalReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "predictor: {}", self.predictor)?;
         writeln!(f, "logs: {}", self.logs.len())?;
-        if self.ego_length == EgoLength::Images {
-            writeln!(
+        match self.ego_length {
+            EgoLength::Gain => {}
+            EgoLength::Images => writeln!(
                 f,
                 "calibrated trajectories: length chosen per window from the images (--ego-length images)"
-            )?;
+            )?,
+            EgoLength::Ground => writeln!(
+                f,
+                "calibrated trajectories: length chosen per window from the images of the road (--ego-length ground)"
+            )?,
         }
         writeln!(f)?;
         writeln!(

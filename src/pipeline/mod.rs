@@ -34,6 +34,7 @@ pub use calibration::{RigCalibration, RigCalibrationEstimator};
 pub use decode::{decode_window, DecodedFrame, WindowCameras};
 pub use ego_gain::EgoGain;
 pub use predict::{GroundTruthPredictor, LoadedModel, ModelPredictor, WindowPredictor};
+use rigid::PhotoDepth;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -73,6 +74,10 @@ pub struct ProcessOptions {
     pub ego_gain: EgoGain,
     /// Whether each calibrated window's trajectory length is chosen from its images.
     pub ego_length: EgoLength,
+    /// Height (metres) of the road in the log's base frame, for
+    /// `EgoLength::Ground`: 0 when the base frame is on the road
+    /// (base_footprint), e.g. -0.3 for a base_link at the rear axle 0.3 m up.
+    pub road_z_m: f64,
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
     pub discovery: DiscoveryConfig,
@@ -93,6 +98,13 @@ pub enum EgoLength {
     /// clouds), but inherits the model's depth scale error: on the held-out
     /// set its poses score lower than the gain's (docs/design-notes.md).
     Images,
+    /// As `Images`, with each pixel's depth where its ray meets a flat road
+    /// instead of the model's: the calibration says how high each camera
+    /// sits above the base frame, whose z = 0 is taken for the road
+    /// (REP 105's base_footprint). Only pixels looking at least
+    /// `photometric::GROUND_MIN_DEPRESSION_DEG` down are compared. Needs a
+    /// base frame; the ego gain where the images do not settle it.
+    Ground,
 }
 
 /// How the cameras of one timestep are tied together.
@@ -171,6 +183,10 @@ pub struct ProcessReport {
     pub photometric_windows: usize,
     /// The median of those windows' stretches.
     pub photometric_stretch_median: Option<f64>,
+    /// With `EgoLength::Ground`: windows whose points were scaled so the
+    /// model's road lies at the calibrated camera height, and the median factor.
+    pub ground_scaled_windows: usize,
+    pub ground_depth_scale_median: Option<f64>,
     /// Whether poses and points are in metres (from the rig calibration) or up to scale.
     pub metric: bool,
     pub scale_note: String,
@@ -369,7 +385,10 @@ pub fn process_scanned_with_sink(
         rigid_rig: options.rigid_rig,
         ego_gain: options.ego_gain.clone(),
         ego_length: options.ego_length,
+        // The road frame: the base frame lowered (or raised) to the road.
+        road_from_base: Isometry3::translation(0.0, 0.0, -options.road_z_m),
         photometric_stretches: Vec::new(),
+        ground_depth_scales: Vec::new(),
         rig_fused_frames: 0,
         estimated_rig_frames: 0,
     };
@@ -415,6 +434,12 @@ pub fn process_scanned_with_sink(
         warnings.push(format!(
             "{} frames: the focal length could not be read off the predicted raymap; posed with the log's calibration (or an assumed 60 degree field of view)",
             state.assumed_intrinsics
+        ));
+    }
+    if options.ego_length == EgoLength::Ground && base_from_ref.is_none() {
+        warnings.push(format!(
+            "--ego-length ground: the reference camera {} has no extrinsics to a base frame, so the road is not known; the model's ego gain was used",
+            info.cameras[reference].name
         ));
     }
     if frame_errors > 20 {
@@ -476,6 +501,10 @@ pub fn process_scanned_with_sink(
         photometric_windows: state.photometric_stretches.len(),
         photometric_stretch_median: crate::util::stats::median(
             state.photometric_stretches.iter().copied(),
+        ),
+        ground_scaled_windows: state.ground_depth_scales.len(),
+        ground_depth_scale_median: crate::util::stats::median(
+            state.ground_depth_scales.iter().copied(),
         ),
         metric,
         scale_note,
@@ -593,12 +622,17 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             match report.ego_length {
                 EgoLength::Gain => "gain",
                 EgoLength::Images => "images",
+                EgoLength::Ground => "ground",
             }
             .to_string(),
         ),
         (
             "photometric_windows".to_string(),
             report.photometric_windows.to_string(),
+        ),
+        (
+            "ground_scaled_windows".to_string(),
+            report.ground_scaled_windows.to_string(),
         ),
         ("metric".to_string(), report.metric.to_string()),
         ("scale_note".to_string(), report.scale_note.clone()),
@@ -629,8 +663,12 @@ struct RunState {
     rigid_rig: RigidRig,
     ego_gain: EgoGain,
     ego_length: EgoLength,
+    /// Base frame to the road frame (the road at z = 0), for `EgoLength::Ground`.
+    road_from_base: Isometry3<f64>,
     /// Per calibrated window whose trajectory length the images chose, that stretch.
     photometric_stretches: Vec<f64>,
+    /// Per window whose points the road scaled (`EgoLength::Ground`), the factor.
+    ground_depth_scales: Vec<f64>,
     /// Frames placed from a fused rig pose.
     rig_fused_frames: u64,
     /// Frames placed from an estimated rig (no calibration).
@@ -663,10 +701,17 @@ impl RunState {
                 &mut cameras,
                 window,
                 self.ego_gain.calibrated,
-                self.ego_length == EgoLength::Images && predictor.predicts_depth(),
+                match self.ego_length {
+                    EgoLength::Gain => None,
+                    EgoLength::Images => predictor.predicts_depth().then_some(PhotoDepth::Model),
+                    EgoLength::Ground => base_from_ref.map(|base_from_ref| {
+                        PhotoDepth::Ground(self.road_from_base * base_from_ref)
+                    }),
+                },
             );
             self.rig_fused_frames += fused.frames as u64;
             self.photometric_stretches.extend(fused.photometric_stretch);
+            self.ground_depth_scales.extend(fused.depth_scale);
             if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
                 self.estimated_rig_frames +=
                     estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated)

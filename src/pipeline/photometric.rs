@@ -27,6 +27,19 @@ const MIN_PAIR_PIXELS: usize = 64;
 /// correlation, at a quarter of the cost.
 const POINT_STRIDE: usize = 2;
 
+/// `PhotoView::on_ground` compares only pixels whose ray points at least
+/// this far (degrees) below the horizon: nearer the horizon the road is far
+/// away and a small pitch of the vehicle moves it a long way (at 6 degrees a
+/// 1 degree pitch changes its distance by a sixth). 3 degrees scored half a
+/// point higher on the validation logs, within their noise
+/// (docs/design-notes.md, "Trajectory length").
+pub const GROUND_MIN_DEPRESSION_DEG: f64 = 6.0;
+
+/// Heights (metres) above the road at which a camera can be on a road
+/// vehicle; outside them the road frame is wrong (`process --road-z`) and
+/// no road view or depth scale is made.
+pub const GROUND_CAMERA_HEIGHT_M: std::ops::RangeInclusive<f64> = 0.3..=10.0;
+
 /// One frame as the comparison needs it, at model resolution.
 #[derive(Debug, Clone)]
 pub struct PhotoView {
@@ -74,6 +87,60 @@ impl PhotoView {
             .filter(|(_, p)| p.iter().all(|c| c.is_finite()))
             .map(|(&i, p)| (Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64), grey[i]))
             .collect();
+        Some(PhotoView {
+            width,
+            height,
+            grey,
+            valid,
+            intrinsics,
+            points,
+        })
+    }
+
+    /// The view of a frame whose points are where its pixels' rays meet a
+    /// flat road, z = 0 of the road frame (`road_from_cam`: the calibrated
+    /// mounting above the road), for rays at least [`GROUND_MIN_DEPRESSION_DEG`] below the
+    /// horizon; the model's depth is not used. None when the frame's sizes
+    /// disagree or the camera is not [`GROUND_CAMERA_HEIGHT_M`] above the road.
+    pub fn on_ground(
+        frame: &WindowFrame,
+        intrinsics: Intrinsics,
+        road_from_cam: &Isometry3<f64>,
+    ) -> Option<PhotoView> {
+        let (width, height) = (
+            frame.colors.width() as usize,
+            frame.colors.height() as usize,
+        );
+        let pixels = width * height;
+        if frame.valid.len() != pixels || frame.image.len() != 3 * pixels {
+            return None;
+        }
+        let camera_height = road_from_cam.translation.z;
+        if !GROUND_CAMERA_HEIGHT_M.contains(&camera_height) {
+            return None;
+        }
+        let grey: Vec<f32> = (0..pixels)
+            .map(|i| (frame.image[i] + frame.image[pixels + i] + frame.image[2 * pixels + i]) / 3.0)
+            .collect();
+        let valid: Vec<bool> = frame.valid.iter().map(|&v| v > 0).collect();
+        let up = road_from_cam.rotation.inverse() * Vector3::z();
+        let min_sin = GROUND_MIN_DEPRESSION_DEG.to_radians().sin();
+        let mut points = Vec::new();
+        for v in (0..height).step_by(POINT_STRIDE) {
+            for u in (0..width).step_by(POINT_STRIDE) {
+                let i = v * width + u;
+                if !valid[i] {
+                    continue;
+                }
+                let ray = intrinsics
+                    .ray_at(u as f64 + 0.5, v as f64 + 0.5)
+                    .normalize();
+                let drop = -up.dot(&ray);
+                if drop >= min_sin {
+                    points.push((ray * (camera_height / drop), grey[i]));
+                }
+            }
+        }
         Some(PhotoView {
             width,
             height,

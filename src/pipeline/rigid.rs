@@ -16,7 +16,7 @@ use crate::rig::RigWindow;
 use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
-use super::photometric::{best_stretch, PhotoView, PosedFrames};
+use super::photometric::{best_stretch, PhotoView, PosedFrames, GROUND_CAMERA_HEIGHT_M};
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
 /// Only frames whose rig raymap the model was given and whose metric
@@ -34,7 +34,7 @@ pub fn fuse_rig_timesteps(
     cameras: &mut WindowCameras,
     window: &RigWindow,
     ego_gain: f64,
-    photometric: bool,
+    photometric: Option<PhotoDepth>,
 ) -> Placement {
     if !cameras.metric {
         return Placement::default();
@@ -46,7 +46,7 @@ pub fn fuse_rig_timesteps(
         .filter_map(|f| Some(((f.timestep, f.camera), f.ref_from_cam_rig?)))
         .collect();
     // The calibration's intrinsics: the model was given them with the rig.
-    let views: Option<Vec<Option<PhotoView>>> = photometric.then(|| {
+    let views: Option<Vec<Option<PhotoView>>> = photometric.map(|depth| {
         cameras
             .frames
             .iter()
@@ -55,11 +55,104 @@ pub fn fuse_rig_timesteps(
                     .frames
                     .iter()
                     .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)?;
-                PhotoView::new(frame, decoded, frame.model_intrinsics.clone()?)
+                let intrinsics = frame.model_intrinsics.clone()?;
+                match depth {
+                    PhotoDepth::Model => PhotoView::new(frame, decoded, intrinsics),
+                    PhotoDepth::Ground(road_from_ref) => PhotoView::on_ground(
+                        frame,
+                        intrinsics,
+                        &(road_from_ref * frame.ref_from_cam_rig?),
+                    ),
+                }
             })
             .collect()
     });
-    place_from_rig(&mut cameras.frames, &mounting, ego_gain, views.as_deref())
+    // The road's depth sets the trajectory's length; the model's points are
+    // scaled so that its own road lies there too.
+    let depth_scale = match photometric {
+        Some(PhotoDepth::Ground(road_from_ref)) => {
+            let scale = ground_depth_scale(&cameras.frames, |decoded| {
+                Some(road_from_ref * mounting.get(&(decoded.timestep, decoded.camera))?)
+            });
+            if let Some(scale) = scale {
+                for frame in &mut cameras.frames {
+                    for p in &mut frame.points_cam {
+                        p.iter_mut().for_each(|c| *c *= scale as f32);
+                    }
+                }
+            }
+            scale
+        }
+        _ => None,
+    };
+    Placement {
+        depth_scale,
+        ..place_from_rig(&mut cameras.frames, &mounting, ego_gain, views.as_deref())
+    }
+}
+
+/// Rays at least this far below the horizon (degrees) mostly end on the road
+/// a few metres ahead, not on a facade: where `ground_depth_scale` reads the
+/// model's road.
+const GROUND_SCALE_DEPRESSION_DEG: f64 = 12.0;
+
+/// Fewest road points for a frame to count in `ground_depth_scale`.
+const GROUND_SCALE_MIN_POINTS: usize = 30;
+
+/// The factor that puts the model's road (its points at least
+/// `GROUND_SCALE_DEPRESSION_DEG` below the horizon, in the frame's own
+/// camera) at the calibrated camera height above the road: the median over
+/// frames of calibrated height over the points' median height below the
+/// camera. `mounting` gives each frame's calibrated `road_from_cam` (the
+/// road at z = 0). None when no frame shows enough road.
+pub fn ground_depth_scale(
+    frames: &[DecodedFrame],
+    mounting: impl Fn(&DecodedFrame) -> Option<Isometry3<f64>>,
+) -> Option<f64> {
+    let min_sin = GROUND_SCALE_DEPRESSION_DEG.to_radians().sin();
+    let mut ratios: Vec<f64> = frames
+        .iter()
+        .filter_map(|frame| {
+            let road_from_cam = mounting(frame)?;
+            let height = road_from_cam.translation.z;
+            if !GROUND_CAMERA_HEIGHT_M.contains(&height) {
+                return None;
+            }
+            let up = road_from_cam.rotation.inverse() * Vector3::z();
+            let mut drops: Vec<f64> = frame
+                .points_cam
+                .iter()
+                .map(|p| Vector3::new(p[0] as f64, p[1] as f64, p[2] as f64))
+                .filter(|p| p.iter().all(|c| c.is_finite()) && p.norm() > 1e-9)
+                .filter_map(|p| {
+                    let drop = -up.dot(&p);
+                    (drop >= min_sin * p.norm()).then_some(drop)
+                })
+                .collect();
+            if drops.len() < GROUND_SCALE_MIN_POINTS {
+                return None;
+            }
+            drops.sort_by(|a, b| a.total_cmp(b));
+            let predicted = drops[drops.len() / 2];
+            (predicted > 1e-9).then(|| height / predicted)
+        })
+        .collect();
+    if ratios.is_empty() {
+        return None;
+    }
+    ratios.sort_by(|a, b| a.total_cmp(b));
+    Some(ratios[ratios.len() / 2])
+}
+
+/// Where the photometric choice of a window's trajectory length takes each
+/// pixel's depth from.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum PhotoDepth {
+    /// The model's pointmap (`EgoLength::Images`).
+    Model,
+    /// A flat road at z = 0 of the road frame; `road_from_ref`, the
+    /// reference camera's mounting above the road (`EgoLength::Ground`).
+    Ground(Isometry3<f64>),
 }
 
 /// The members' poses with the trajectory stretched by `stretch` about
@@ -201,6 +294,7 @@ fn place_from_rig(
     Placement {
         frames: poses.len(),
         photometric_stretch: photometric,
+        depth_scale: None,
     }
 }
 
@@ -212,6 +306,9 @@ pub struct Placement {
     /// The trajectory's stretch, where the images chose it (else the ego
     /// gain was used).
     pub photometric_stretch: Option<f64>,
+    /// With the road's depth (`PhotoDepth::Ground`): the factor the points
+    /// were scaled by ([`ground_depth_scale`]).
+    pub depth_scale: Option<f64>,
 }
 
 /// Gives a frame a new pose. The pointmap is predicted in the window's
