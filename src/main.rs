@@ -539,6 +539,9 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
             }
+            if !road_z.is_finite() {
+                bail!("--road-z {road_z}: the road's height in the base frame must be a number of metres");
+            }
             // Created now, so an unwritable report path fails before the run, not after it.
             let report_file = report
                 .as_deref()

@@ -184,7 +184,7 @@ fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
 /// images (within the candidates around the gain) and says so; the default
 /// uses the gain.
 #[test]
-fn ego_length_from_the_images_stretches_calibrated_windows_and_says_so() {
+fn ego_length_from_the_images_or_the_road_stretches_calibrated_windows_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("drive.mcap");
     let config = rig3r::synth::SynthConfig {
@@ -193,7 +193,7 @@ fn ego_length_from_the_images_stretches_calibrated_windows_and_says_so() {
         ..Default::default()
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let run = |ego_length: EgoLength| {
+    let run = |ego_length: EgoLength, road_z_m: f64| {
         let mut predictor = ModelPredictor {
             model: Rig3r::load_dir(&model_dir(), &candle_core::Device::Cpu).expect("loads"),
             name: "models/default".into(),
@@ -201,13 +201,14 @@ fn ego_length_from_the_images_stretches_calibrated_windows_and_says_so() {
         let options = ProcessOptions {
             ego_gain: EgoGain::for_model_dir(&model_dir()).expect("ego_gain.json"),
             ego_length,
+            road_z_m,
             ..Default::default()
         };
         let output = dir.path().join("out.mcap");
         let report = process(&input, &output, &mut predictor, &options, |_, _| {}).unwrap();
         (report, mcap_metadata(&output, "rig3r.run"))
     };
-    let (images, images_record) = run(EgoLength::Images);
+    let (images, images_record) = run(EgoLength::Images, 0.0);
     let gain = images.ego_gain.calibrated;
     assert!(images.metric && images.windows > 0);
     assert!(
@@ -226,10 +227,33 @@ fn ego_length_from_the_images_stretches_calibrated_windows_and_says_so() {
         images_record["photometric_windows"],
         images.photometric_windows.to_string()
     );
-    let (by_gain, gain_record) = run(EgoLength::Gain);
+    assert_eq!(images.ground_scaled_windows, 0);
+    let (by_gain, gain_record) = run(EgoLength::Gain, 0.0);
     assert_eq!(by_gain.photometric_windows, 0);
     assert_eq!(by_gain.photometric_stretch_median, None);
     assert_eq!(gain_record["ego_length"], "gain");
+
+    // The road: the synthetic base frame is on it.
+    let (ground, ground_record) = run(EgoLength::Ground, 0.0);
+    assert!(ground.photometric_windows > 0 && ground.photometric_windows <= ground.windows);
+    let median = ground.photometric_stretch_median.expect("a median stretch");
+    assert!(
+        median >= gain / 4.0 && median <= gain * 8.0,
+        "stretch {median}, gain {gain}"
+    );
+    assert_eq!(ground.ground_scaled_windows, ground.windows);
+    let scale = ground.ground_depth_scale_median.expect("a depth scale");
+    assert!(scale > 0.2 && scale < 5.0, "depth scale {scale}");
+    assert_eq!(ground_record["ego_length"], "ground");
+    assert_eq!(
+        ground_record["ground_scaled_windows"],
+        ground.windows.to_string()
+    );
+    // A road 5 m above the base frame puts every camera under it: no road
+    // to compare, so the gain is used and the points are left as they are.
+    let (buried, _) = run(EgoLength::Ground, 5.0);
+    assert_eq!(buried.photometric_windows, 0);
+    assert_eq!(buried.ground_scaled_windows, 0);
 }
 
 #[test]

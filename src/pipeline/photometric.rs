@@ -54,6 +54,24 @@ pub struct PhotoView {
     points: Vec<(Vector3<f64>, f32)>,
 }
 
+/// A window frame's size, grey levels (mean of RGB, 0 in the padding) and
+/// valid pixels; None when its sizes disagree.
+fn grey_levels(frame: &WindowFrame) -> Option<(usize, usize, Vec<f32>, Vec<bool>)> {
+    let (width, height) = (
+        frame.colors.width() as usize,
+        frame.colors.height() as usize,
+    );
+    let pixels = width * height;
+    if frame.valid.len() != pixels || frame.image.len() != 3 * pixels {
+        return None;
+    }
+    let grey: Vec<f32> = (0..pixels)
+        .map(|i| (frame.image[i] + frame.image[pixels + i] + frame.image[2 * pixels + i]) / 3.0)
+        .collect();
+    let valid: Vec<bool> = frame.valid.iter().map(|&v| v > 0).collect();
+    Some((width, height, grey, valid))
+}
+
 impl PhotoView {
     /// The view of a decoded frame, before it is moved: its points are then
     /// the model's depth in the model's own camera. `intrinsics` are at
@@ -63,20 +81,9 @@ impl PhotoView {
         decoded: &DecodedFrame,
         intrinsics: Intrinsics,
     ) -> Option<PhotoView> {
-        let (width, height) = (
-            frame.colors.width() as usize,
-            frame.colors.height() as usize,
-        );
-        let pixels = width * height;
-        if frame.valid.len() != pixels || frame.image.len() != 3 * pixels {
-            return None;
-        }
-        let grey: Vec<f32> = (0..pixels)
-            .map(|i| (frame.image[i] + frame.image[pixels + i] + frame.image[2 * pixels + i]) / 3.0)
-            .collect();
-        let valid: Vec<bool> = frame.valid.iter().map(|&v| v > 0).collect();
+        let (width, height, grey, valid) = grey_levels(frame)?;
         // decode_window keeps one point per valid pixel, in raster order.
-        let valid_pixels: Vec<usize> = (0..pixels).filter(|&i| valid[i]).collect();
+        let valid_pixels: Vec<usize> = (0..width * height).filter(|&i| valid[i]).collect();
         if valid_pixels.len() != decoded.points_cam.len() {
             return None;
         }
@@ -99,30 +106,35 @@ impl PhotoView {
 
     /// The view of a frame whose points are where its pixels' rays meet a
     /// flat road, z = 0 of the road frame (`road_from_cam`: the calibrated
-    /// mounting above the road), for rays at least [`GROUND_MIN_DEPRESSION_DEG`] below the
-    /// horizon; the model's depth is not used. None when the frame's sizes
-    /// disagree or the camera is not [`GROUND_CAMERA_HEIGHT_M`] above the road.
+    /// mounting above the road), for rays at least
+    /// [`GROUND_MIN_DEPRESSION_DEG`] below the horizon; the model's depth is
+    /// not used. None when the frame's sizes disagree or the camera is not
+    /// [`GROUND_CAMERA_HEIGHT_M`] above the road.
     pub fn on_ground(
         frame: &WindowFrame,
         intrinsics: Intrinsics,
         road_from_cam: &Isometry3<f64>,
     ) -> Option<PhotoView> {
-        let (width, height) = (
-            frame.colors.width() as usize,
-            frame.colors.height() as usize,
-        );
-        let pixels = width * height;
-        if frame.valid.len() != pixels || frame.image.len() != 3 * pixels {
-            return None;
-        }
+        let (width, height, grey, valid) = grey_levels(frame)?;
+        Self::of_road(width, height, grey, valid, intrinsics, road_from_cam)
+    }
+
+    /// [`PhotoView::on_ground`] on grey levels and valid pixels.
+    fn of_road(
+        width: usize,
+        height: usize,
+        grey: Vec<f32>,
+        valid: Vec<bool>,
+        intrinsics: Intrinsics,
+        road_from_cam: &Isometry3<f64>,
+    ) -> Option<PhotoView> {
         let camera_height = road_from_cam.translation.z;
-        if !GROUND_CAMERA_HEIGHT_M.contains(&camera_height) {
+        if !GROUND_CAMERA_HEIGHT_M.contains(&camera_height)
+            || grey.len() != width * height
+            || valid.len() != width * height
+        {
             return None;
         }
-        let grey: Vec<f32> = (0..pixels)
-            .map(|i| (frame.image[i] + frame.image[pixels + i] + frame.image[2 * pixels + i]) / 3.0)
-            .collect();
-        let valid: Vec<bool> = frame.valid.iter().map(|&v| v > 0).collect();
         let up = road_from_cam.rotation.inverse() * Vector3::z();
         let min_sin = GROUND_MIN_DEPRESSION_DEG.to_radians().sin();
         let mut points = Vec::new();
@@ -468,6 +480,87 @@ mod tests {
             .collect();
         let predicted = vec![Vector3::zeros(); 3];
         assert_eq!(stretch_for(&truth, &predicted), None);
+    }
+
+    /// Camera height above the road in the road tests (metres).
+    const ROAD_CAMERA_HEIGHT: f64 = 1.6;
+
+    /// A camera `forward` metres along the road, 1.6 m up, looking ahead and
+    /// 10 degrees down (camera x right, y down, z ahead; road x ahead, z up).
+    fn road_from_camera(forward: f64) -> Isometry3<f64> {
+        let ahead = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let rotation = nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 10f64.to_radians())
+            * nalgebra::Rotation3::from_matrix_unchecked(ahead);
+        Isometry3::from_parts(
+            Translation3::new(forward, 0.0, ROAD_CAMERA_HEIGHT),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&rotation),
+        )
+    }
+
+    /// The road view of a camera at `road_from_cam` over a road textured
+    /// like the wall; the sky is flat.
+    fn road_view(road_from_cam: &Isometry3<f64>) -> PhotoView {
+        let k = intrinsics();
+        let mut grey = Vec::with_capacity(SIZE * SIZE);
+        for v in 0..SIZE {
+            for u in 0..SIZE {
+                let ray = road_from_cam.rotation * k.ray_at(u as f64 + 0.5, v as f64 + 0.5);
+                grey.push(if ray.z < -1e-6 {
+                    let hit = road_from_cam.translation.vector - ray * (ROAD_CAMERA_HEIGHT / ray.z);
+                    texture(hit.x, hit.y)
+                } else {
+                    0.9
+                });
+            }
+        }
+        PhotoView::of_road(SIZE, SIZE, grey, vec![true; SIZE * SIZE], k, road_from_cam)
+            .expect("a road view")
+    }
+
+    #[test]
+    fn road_views_put_their_points_on_the_road_below_the_horizon() {
+        let road_from_cam = road_from_camera(0.0);
+        let view = road_view(&road_from_cam);
+        assert!(view.points.len() > 300, "{} points", view.points.len());
+        let min_sin = GROUND_MIN_DEPRESSION_DEG.to_radians().sin();
+        for (point, _) in &view.points {
+            let on_road = road_from_cam * Point3::from(*point);
+            assert!(on_road.z.abs() < 1e-9, "{on_road}");
+            let ray = road_from_cam.rotation * point.normalize();
+            assert!(-ray.z >= min_sin - 1e-12, "{ray}");
+        }
+        // A base frame that is not on the road (a camera 0.1 m up) gives no view.
+        let low = Isometry3::from_parts(Translation3::new(0.0, 0.0, 0.1), road_from_cam.rotation);
+        let grey = vec![0.5; SIZE * SIZE];
+        assert!(PhotoView::of_road(
+            SIZE,
+            SIZE,
+            grey,
+            vec![true; SIZE * SIZE],
+            intrinsics(),
+            &low
+        )
+        .is_none());
+    }
+
+    #[test]
+    fn the_road_stretches_a_shrunk_forward_trajectory_back() {
+        // 2 m per timestep along the road; the "model" says 0.8 m.
+        let truth: Vec<Isometry3<f64>> = (0..3).map(|t| road_from_camera(2.0 * t as f64)).collect();
+        let views: Vec<Option<PhotoView>> = truth.iter().map(|p| Some(road_view(p))).collect();
+        let poses_at = |stretch: f64| -> PosedFrames {
+            truth
+                .iter()
+                .enumerate()
+                .map(|(t, road_from_cam)| {
+                    let mut ref_from_cam = truth[0].inverse() * road_from_cam;
+                    ref_from_cam.translation.vector *= 0.4 * stretch;
+                    (t, t, ref_from_cam)
+                })
+                .collect()
+        };
+        let stretch = best_stretch(poses_at, &views, 1.0).expect("a clear minimum");
+        assert!((stretch - 2.5).abs() < 0.1, "stretch {stretch}");
     }
 
     #[test]

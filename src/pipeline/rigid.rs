@@ -395,6 +395,61 @@ mod tests {
     use super::*;
     use crate::pipeline::test_util::{assert_poses_near, frame, pose};
 
+    /// A camera 1.6 m above the road, looking ahead and 10 degrees down
+    /// (camera x right, y down, z ahead; road x ahead, z up).
+    fn over_the_road() -> Isometry3<f64> {
+        let ahead = nalgebra::Matrix3::new(0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0);
+        let rotation = nalgebra::Rotation3::from_axis_angle(&Vector3::y_axis(), 10f64.to_radians())
+            * nalgebra::Rotation3::from_matrix_unchecked(ahead);
+        Isometry3::from_parts(
+            nalgebra::Translation3::new(0.0, 0.0, 1.6),
+            nalgebra::UnitQuaternion::from_rotation_matrix(&rotation),
+        )
+    }
+
+    /// The frame's points where its pixels' rays meet the road, times
+    /// `depth_error` (rays that miss the road end 50 m out).
+    fn road_points(road_from_cam: &Isometry3<f64>, depth_error: f64) -> Vec<[f32; 3]> {
+        let k = crate::camera::Intrinsics::centered(64, 64, 40.0, 40.0);
+        let mut points = Vec::new();
+        for v in 0..64 {
+            for u in 0..64 {
+                let ray = k.ray_at(u as f64 + 0.5, v as f64 + 0.5).normalize();
+                let down = -(road_from_cam.rotation * ray).z;
+                let depth = if down > 1e-3 { 1.6 / down } else { 50.0 };
+                let p = ray * depth.min(50.0) * depth_error;
+                points.push([p.x as f32, p.y as f32, p.z as f32]);
+            }
+        }
+        points
+    }
+
+    #[test]
+    fn the_ground_scale_puts_the_model_road_at_the_calibrated_height() {
+        let road_from_cam = over_the_road();
+        // The "model" puts everything 1.4 times too deep, in both frames.
+        let frames: Vec<DecodedFrame> = (0..2)
+            .map(|t| {
+                let mut f = frame(t, 0, Isometry3::identity());
+                f.points_cam = road_points(&road_from_cam, 1.4);
+                f
+            })
+            .collect();
+        let scale = ground_depth_scale(&frames, |_| Some(road_from_cam)).expect("road seen");
+        assert!((scale - 1.0 / 1.4).abs() < 1e-4, "scale {scale}");
+        // Without a mounting, or with the camera 0.1 m up (the base frame is
+        // not on the road), or looking only at the sky: no scale.
+        assert_eq!(ground_depth_scale(&frames, |_| None), None);
+        let low = Isometry3::from_parts(
+            nalgebra::Translation3::new(0.0, 0.0, 0.1),
+            road_from_cam.rotation,
+        );
+        assert_eq!(ground_depth_scale(&frames, |_| Some(low)), None);
+        let mut sky = frame(0, 0, Isometry3::identity());
+        sky.points_cam = vec![[0.0, -5.0, 20.0]; 500];
+        assert_eq!(ground_depth_scale(&[sky], |_| Some(road_from_cam)), None);
+    }
+
     #[test]
     fn cameras_of_a_timestep_keep_the_calibrated_mounting_and_average_the_rig_pose() {
         let rig_from_cam = [
