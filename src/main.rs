@@ -107,7 +107,7 @@ enum Command {
     },
     /// Run Rig3R over a drive log and write poses, pointmaps and the rig calibration as MCAP.
     #[command(
-        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none   # discover the rig; the model gets no calibration\n  rig3r process drive.mcap -o out.mcap --random-weights  # check the plumbing without a model\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n  rig3r process drive.mcap -o out.mcap --confidence 25%   # keep each frame's most confident 75% of points\n  rig3r process drive.mcap -o out.mcap --ego-length images   # trajectory length from the images: clouds agree better\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
+        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none   # discover the rig; the model gets no calibration\n  rig3r process drive.mcap -o out.mcap --random-weights  # check the plumbing without a model\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n  rig3r process drive.mcap -o out.mcap --confidence 25%   # keep each frame's most confident 75% of points\n  rig3r process drive.mcap -o out.mcap --ego-length images   # trajectory length from the images: clouds agree better\n  rig3r process drive.mcap -o out.mcap --ego-length ground --road-z -0.3   # from the road, 0.3 m below base_link\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
     )]
     Process {
         log: PathBuf,
