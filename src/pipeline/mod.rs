@@ -101,9 +101,11 @@ pub enum EgoLength {
     /// As `Images`, with each pixel's depth where its ray meets a flat road
     /// instead of the model's: the calibration says how high each camera
     /// sits above the base frame, whose z = 0 is taken for the road
-    /// (REP 105's base_footprint). Only pixels looking at least
-    /// `photometric::GROUND_MIN_DEPRESSION_DEG` down are compared. Needs a
-    /// base frame; the ego gain where the images do not settle it.
+    /// (REP 105's base_footprint; [`ProcessOptions::road_z_m`] moves it).
+    /// Only pixels looking at least `photometric::GROUND_MIN_DEPRESSION_DEG`
+    /// down are compared, and the window's points are scaled so that the
+    /// model's own road lies there too (`rigid::ground_depth_scale`). Needs
+    /// a base frame; the ego gain where the images do not settle it.
     Ground,
 }
 
