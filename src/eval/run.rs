@@ -42,7 +42,7 @@ use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
     process_with_sink, EgoLength, GroundTruthPredictor, LoadedModel, ModelPredictor, PipelineError,
-    ProcessOptions, RigidRig, WindowOutput, WindowPredictor, WindowSink,
+    ProcessOptions, RigidRig, SelfCalibration, WindowOutput, WindowPredictor, WindowSink,
 };
 use crate::rig::{MetadataSelection, WindowConfig};
 use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
@@ -330,6 +330,12 @@ fn settings() -> Vec<Setting> {
             "  Unstr, rig estimated by channel",
             MetadataSelection::NONE,
             Estimated,
+        ),
+        setting(
+            "discovered",
+            "  no calibration: rig discovered, then Calib",
+            MetadataSelection::ALL,
+            Calibrated,
         ),
         setting("all", "Rig3R Calib", MetadataSelection::ALL, Calibrated),
         setting(
@@ -803,6 +809,9 @@ fn evaluate_loaded(
         let (truth, info, log_notes) = GroundTruth::load(path)?;
         notes.extend(log_notes);
         let cameras = info.cameras.len();
+        // The metadata-none run's discovered rig, for the "discovered" setting.
+        let mut discovered_rig = None;
+        let mut estimated_rig = None;
         for Setting {
             label,
             method,
@@ -848,6 +857,31 @@ fn evaluate_loaded(
                 discovery: setting_discovery,
                 ..Default::default()
             };
+            let self_calibration = if label == "discovered" {
+                let (Some(rig), Some(estimate)) = (&discovered_rig, &estimated_rig) else {
+                    notes.push(format!(
+                        "{} metadata {label}: skipped: no rig was discovered",
+                        path.display()
+                    ));
+                    continue;
+                };
+                match SelfCalibration::from_discovery(rig, estimate, &info.cameras) {
+                    Ok(calibration) => Some(calibration),
+                    Err(why) => {
+                        notes.push(format!(
+                            "{} metadata {label}: skipped: {why}",
+                            path.display()
+                        ));
+                        continue;
+                    }
+                }
+            } else {
+                None
+            };
+            let process_options = ProcessOptions {
+                self_calibration,
+                ..process_options
+            };
             let output = scratch_output(run_index);
             run_index += 1;
             let result = process_with_sink(
@@ -874,6 +908,10 @@ fn evaluate_loaded(
                 report.windows,
                 report.times.total_s
             ));
+            if label == "none" {
+                discovered_rig = report.discovered_rig.clone();
+                estimated_rig = Some(report.rig_calibration.clone());
+            }
             let mut scores = sink.scores;
             for note in scores.notes.drain(..) {
                 notes.push(format!("{} metadata {label}: {note}", path.display()));

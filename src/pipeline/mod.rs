@@ -12,6 +12,7 @@ pub mod estimated_rig;
 pub mod photometric;
 pub mod predict;
 pub mod rigid;
+pub mod self_calibration;
 #[cfg(test)]
 mod test_util;
 
@@ -35,6 +36,7 @@ pub use decode::{decode_window, DecodedFrame, WindowCameras};
 pub use ego_gain::EgoGain;
 pub use predict::{GroundTruthPredictor, LoadedModel, ModelPredictor, WindowPredictor};
 use rigid::PhotoDepth;
+pub use self_calibration::SelfCalibration;
 
 #[derive(Debug, thiserror::Error)]
 pub enum PipelineError {
@@ -81,6 +83,9 @@ pub struct ProcessOptions {
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
     pub discovery: DiscoveryConfig,
+    /// A rig calibration discovered by an earlier pass, in place of the
+    /// log's (`self_calibration`): the model then gets it as rig metadata.
+    pub self_calibration: Option<SelfCalibration>,
 }
 
 /// How long a calibrated window's fused rig trajectory is made (its
@@ -319,11 +324,16 @@ pub fn process_scanned_with_sink(
         .map_err(|reason| PipelineError::Input(format!("rig discovery config: {reason}")))?;
     let mut times = StageTimes::default();
     let ScannedLog {
-        reader,
+        mut reader,
         started,
         scan_s,
     } = scanned;
     reader.require_cameras()?;
+    if let Some(calibration) = &options.self_calibration {
+        calibration
+            .apply(&mut reader.info.cameras)
+            .map_err(|why| PipelineError::Input(format!("discovered calibration: {why}")))?;
+    }
     times.demux_s += scan_s;
     let input = reader.info.path.clone();
     let input = input.as_path();
@@ -468,7 +478,13 @@ pub fn process_scanned_with_sink(
         )));
     }
     let metric = state.metric.unwrap_or(false);
-    let scale_note = if metric {
+    // A discovered rig in rig units gives windows a scale, not metres.
+    let metric_units = options.self_calibration.as_ref().is_none_or(|c| c.metric);
+    let scale_note = if metric && !metric_units {
+        "poses and points are in the units of the discovered rig (the mean distance of its cameras from camera 0 is 1)".to_string()
+    } else if metric && options.self_calibration.is_some() {
+        "poses and points are in metres: the scale comes from the discovered rig".to_string()
+    } else if metric {
         "poses and points are in metres: the scale comes from the log's rig calibration".to_string()
     } else {
         "poses and points are up to scale: no metric rig calibration with two or more cameras"
@@ -508,7 +524,7 @@ pub fn process_scanned_with_sink(
         ground_depth_scale_median: crate::util::stats::median(
             state.ground_depth_scales.iter().copied(),
         ),
-        metric,
+        metric: metric && metric_units,
         scale_note,
         alignment: state.alignment,
         rig_calibration,
