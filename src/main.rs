@@ -127,6 +127,12 @@ enum Command {
         /// log has calibration and extrinsics, none otherwise).
         #[arg(long)]
         metadata: Option<rig3r::rig::MetadataSelection>,
+        /// Discover the rig in a first pass (the metadata-free model, no metadata), then run
+        /// the model given each frame's channel, its timestamp and the discovered mountings.
+        /// The default for a log of two or more cameras without calibration when no model
+        /// is named (`--metadata none` runs the first pass alone).
+        #[arg(long, conflicts_with_all = ["metadata", "random_weights", "ground_truth_raymaps"])]
+        self_calibrate: bool,
         /// Timesteps per window (default: as many as the frame budget allows).
         #[arg(long)]
         window_timesteps: Option<usize>,
@@ -372,6 +378,15 @@ fn shipped_model_for(
     dir
 }
 
+/// Whether a log of two or more cameras lacks the rig calibration the
+/// model's rig metadata needs (the case `process` self-calibrates by default).
+fn without_rig_calibration(info: &rig3r::log::LogInfo) -> bool {
+    use rig3r::rig::MetadataSelection;
+    let reference = rig3r::rig::reference_camera(&info.cameras);
+    info.cameras.len() >= 2
+        && MetadataSelection::default_for(&info.cameras, reference).0 == MetadataSelection::NONE
+}
+
 /// A model directory for `process`, as a boxed predictor, its discovery clustering and its
 /// ego gain.
 fn load_model(
@@ -510,6 +525,7 @@ fn run(cli: Cli) -> Result<()> {
             random_weights,
             ground_truth_raymaps,
             metadata,
+            self_calibrate,
             window_timesteps,
             stride,
             frame_budget,
@@ -604,6 +620,14 @@ fn run(cli: Cli) -> Result<()> {
                 road_z_m: road_z,
                 ..Default::default()
             };
+            // Two passes where asked, or by default for a multi-camera log without calibration
+            // run with the shipped models.
+            let auto_self_calibrate = metadata.is_none()
+                && explicit_model.is_none()
+                && !random_weights
+                && !ground_truth_raymaps
+                && without_rig_calibration(&scanned.reader.info);
+            let two_pass = self_calibrate || auto_self_calibrate;
             // --discovery, else the model directory's discovery.json, else the defaults.
             let mut model_discovery = None;
             let mut predictor: Box<dyn rig3r::pipeline::WindowPredictor> = if ground_truth_raymaps {
@@ -621,29 +645,71 @@ fn run(cli: Cli) -> Result<()> {
             } else {
                 let (predictor, clustering, ego_gain) = match explicit_model {
                     Some(loaded) => loaded,
+                    // The second pass is given the rig metadata: the default model.
+                    None if two_pass => load_model(&rig3r::model::default_model_dir())?,
                     None => load_model(&shipped_model_for(&scanned.reader.info, metadata))?,
                 };
                 model_discovery = Some(clustering);
                 options.ego_gain = ego_gain;
                 predictor
             };
-            options.discovery = discovery.or(model_discovery).unwrap_or_default();
+            options.discovery = discovery.clone().or(model_discovery).unwrap_or_default();
+            let discoverer = if two_pass {
+                if auto_self_calibrate {
+                    tracing::info!(
+                        "no rig calibration in the log: discovering the rig first, then running the default model with it (--metadata none for the first pass alone)"
+                    );
+                }
+                let (predictor, clustering, ego_gain) =
+                    load_model(&rig3r::model::shipped_model_dir(true))?;
+                let discover_options = rig3r::pipeline::ProcessOptions {
+                    discovery: discovery.clone().unwrap_or(clustering),
+                    ego_gain,
+                    ..options.clone()
+                };
+                Some((predictor, discover_options))
+            } else {
+                None
+            };
             let bar = rig3r::util::progress::bar(0, "windows");
-            let run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| {
-                rig3r::pipeline::process_scanned_with_sink(
+            let mut discovering = false;
+            let mut progress = |pass: rig3r::pipeline::Pass, done: usize, total: usize| {
+                let first = pass == rig3r::pipeline::Pass::Discovery;
+                if first != discovering {
+                    discovering = first;
+                    bar.set_message(if first {
+                        "(pass 1: discovering the rig)"
+                    } else {
+                        "(pass 2)"
+                    });
+                }
+                bar.set_length(total as u64);
+                bar.set_position(done as u64);
+                if bar.is_hidden() && (done % 10 == 0 || done == total) {
+                    let what = if first { " (discovering the rig)" } else { "" };
+                    tracing::info!("process: {done}/{total} windows{what}");
+                }
+            };
+            let mut discoverer = discoverer;
+            let run_with = |sink: &mut dyn rig3r::pipeline::WindowSink| match discoverer.as_mut() {
+                Some((first, discover_options)) => rig3r::pipeline::process_self_calibrated(
+                    scanned,
+                    &output,
+                    first.as_mut(),
+                    discover_options,
+                    predictor.as_mut(),
+                    &options,
+                    &mut progress,
+                    sink,
+                ),
+                None => rig3r::pipeline::process_scanned_with_sink(
                     scanned,
                     &output,
                     predictor.as_mut(),
                     &options,
-                    |done, total| {
-                        bar.set_length(total as u64);
-                        bar.set_position(done as u64);
-                        if bar.is_hidden() && (done % 10 == 0 || done == total) {
-                            tracing::info!("process: {done}/{total} windows");
-                        }
-                    },
+                    |done, total| progress(rig3r::pipeline::Pass::Calibrated, done, total),
                     sink,
-                )
+                ),
             };
             #[cfg(feature = "rerun")]
             let result = match rrd_sink.as_mut() {
@@ -713,6 +779,23 @@ fn run(cli: Cli) -> Result<()> {
                     plural(cameras),
                     plural(windows),
                     rig.units
+                );
+            }
+            if let Some(calibration) = &run.self_calibration {
+                let shares: Vec<String> = calibration
+                    .channels
+                    .iter()
+                    .map(|c| match c.discovered_camera {
+                        Some(id) => {
+                            format!("{} = camera {id} ({:.0}%)", c.channel, c.share_percent)
+                        }
+                        None => format!("{} = its frames' mean", c.channel),
+                    })
+                    .collect();
+                println!(
+                    "self-calibrated: the model was given the rig discovered in a first pass ({:.1} s): {}",
+                    calibration.first_pass_s,
+                    shares.join(", ")
                 );
             }
             if run.ego_length != rig3r::pipeline::EgoLength::Gain {

@@ -36,7 +36,16 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
     let report = evaluate(&options, |_| {}).unwrap();
     println!("{report}");
 
-    for metadata in ["none", "none-rigid", "all", "all-raw", "cam", "time", "rig"] {
+    for metadata in [
+        "none",
+        "none-rigid",
+        "discovered",
+        "all",
+        "all-raw",
+        "cam",
+        "time",
+        "rig",
+    ] {
         let row = report.pose_row(metadata).unwrap();
         let m = row.metrics.unwrap();
         assert!(row.windows >= 2, "{metadata}: {} windows", row.windows);

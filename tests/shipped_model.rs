@@ -257,7 +257,7 @@ fn ego_length_from_the_images_or_the_road_stretches_calibrated_windows_and_says_
 }
 
 #[test]
-fn process_without_model_runs_the_metadata_free_model_when_the_model_gets_no_metadata() {
+fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_without_calibration() {
     let dir = tempfile::tempdir().unwrap();
     let calibrated = dir.path().join("calibrated.mcap");
     let bare = dir.path().join("bare.mcap");
@@ -276,7 +276,9 @@ fn process_without_model_runs_the_metadata_free_model_when_the_model_gets_no_met
     synthesize(&without_calibration, &bare, |_, _| {}).unwrap();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     // (log, extra arguments, the model that must run, the metadata it gets)
-    let cases: [(&Path, &[&str], &str, &str); 3] = [
+    // Without calibration `process` discovers the rig with the metadata-free model, then
+    // runs the default given it ("self_calibration"); --metadata none is the first pass alone.
+    let cases: [(&Path, &[&str], &str, &str); 5] = [
         (&calibrated, &[], "default", "all"),
         (
             &calibrated,
@@ -284,7 +286,9 @@ fn process_without_model_runs_the_metadata_free_model_when_the_model_gets_no_met
             "metadata-free",
             "none",
         ),
-        (&bare, &[], "metadata-free", "none"),
+        (&bare, &[], "default", "all"),
+        (&bare, &["--metadata", "none"], "metadata-free", "none"),
+        (&calibrated, &["--self-calibrate"], "default", "all"),
     ];
     for (index, (log, extra, expected_model, expected_metadata)) in cases.into_iter().enumerate() {
         let report_path = dir.path().join(format!("report-{index}.json"));
@@ -308,12 +312,35 @@ fn process_without_model_runs_the_metadata_free_model_when_the_model_gets_no_met
         let expected = models.join(expected_model).display().to_string();
         assert_eq!(report["model"], expected.as_str(), "case {index}");
         assert_eq!(report["metadata"], expected_metadata, "case {index}");
+        let two_pass = (log == bare.as_path() && extra.is_empty()) || extra == ["--self-calibrate"];
+        let calibration = &report["self_calibration"];
+        assert_eq!(
+            !calibration.is_null(),
+            two_pass,
+            "case {index}: {calibration}"
+        );
+        if two_pass {
+            let channels = calibration["channels"].as_array().expect("channels");
+            assert_eq!(channels.len(), 2, "case {index}");
+            assert!(calibration["first_pass_s"].as_f64().unwrap() > 0.0);
+            // The first pass's rig goes into the output, and its scratch file is gone.
+            assert!(
+                report["discovered_rig"]["cameras"].is_array(),
+                "case {index}"
+            );
+            let leftovers: Vec<_> = std::fs::read_dir(dir.path())
+                .unwrap()
+                .filter_map(|e| e.ok())
+                .filter(|e| e.file_name().to_string_lossy().contains("discovery-pass"))
+                .collect();
+            assert!(leftovers.is_empty(), "case {index}: {leftovers:?}");
+        }
         // The calibration audit is printed per camera where the log has a calibration.
         let stdout = String::from_utf8_lossy(&output.stdout);
         let audited = stdout.contains("rig calibration from the images against the log's");
         assert_eq!(
             audited,
-            log == calibrated.as_path(),
+            log == calibrated.as_path() && !two_pass,
             "case {index}: {stdout}"
         );
         if audited {

@@ -202,6 +202,8 @@ pub struct ProcessReport {
     /// The rig discovered from the predicted rig raymaps, with each frame's camera, when the
     /// model was not given the rig (metadata without `rig`).
     pub discovered_rig: Option<DiscoveredRig>,
+    /// The calibration a first pass discovered and this run was given (two-pass runs).
+    pub self_calibration: Option<SelfCalibration>,
     pub warnings: Vec<String>,
     pub times: StageTimes,
     pub images_per_s: f64,
@@ -309,6 +311,124 @@ pub fn process_with_sink(
     process_scanned_with_sink(scanned, output, predictor, options, on_window, sink)
 }
 
+/// Which pass of [`process_self_calibrated`] a progress report is from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Pass {
+    /// No metadata: discovering the rig.
+    Discovery,
+    /// The model given the discovered rig; this pass writes the output.
+    Calibrated,
+}
+
+/// Two passes for a log without a rig calibration. The first runs
+/// `discoverer` without metadata and discovers the rig; the second runs
+/// `predictor` with every frame's channel and timestamp and the discovered
+/// mountings as rig metadata (`self_calibration`), and writes `output`. Where
+/// no calibration can be made of the first pass (a channel without frames,
+/// say), its own output is kept as `output`, with a warning that says why.
+#[allow(clippy::too_many_arguments)]
+pub fn process_self_calibrated(
+    scanned: ScannedLog,
+    output: &Path,
+    discoverer: &mut dyn WindowPredictor,
+    discover_options: &ProcessOptions,
+    predictor: &mut dyn WindowPredictor,
+    options: &ProcessOptions,
+    mut on_window: impl FnMut(Pass, usize, usize),
+    sink: &mut dyn WindowSink,
+) -> Result<ProcessReport, PipelineError> {
+    let input = scanned.reader.info.path.clone();
+    let scratch = first_pass_path(output);
+    let first_options = ProcessOptions {
+        metadata: Some(MetadataSelection::NONE),
+        self_calibration: None,
+        ..discover_options.clone()
+    };
+    let first = process_scanned_with_sink(
+        scanned,
+        &scratch,
+        discoverer,
+        &first_options,
+        |done, total| on_window(Pass::Discovery, done, total),
+        &mut (),
+    );
+    let first = match first {
+        Ok(report) => report,
+        Err(e) => {
+            let _ = std::fs::remove_file(&scratch);
+            return Err(e);
+        }
+    };
+    let rescanned = ScannedLog::open(&input);
+    let calibration = rescanned
+        .as_ref()
+        .map_err(|e| e.to_string())
+        .and_then(|log| SelfCalibration::from_report(&first, &log.reader.info.cameras));
+    let (rescanned, mut calibration) = match (rescanned, calibration) {
+        (Ok(log), Ok(calibration)) => (log, calibration),
+        (_, Err(why)) => {
+            // Keep the first pass's result rather than nothing.
+            std::fs::rename(&scratch, output).map_err(|source| PipelineError::Io {
+                path: output.to_path_buf(),
+                source,
+            })?;
+            let mut report = first;
+            report.output = output.display().to_string();
+            report
+                .warnings
+                .push(format!("no calibration from the discovered rig ({why}): this output is the metadata-none pass"));
+            return Ok(report);
+        }
+        (Err(e), Ok(_)) => {
+            let _ = std::fs::remove_file(&scratch);
+            return Err(e);
+        }
+    };
+    let _ = std::fs::remove_file(&scratch);
+    calibration.first_pass_s = first.times.total_s;
+    let second_options = ProcessOptions {
+        metadata: Some(MetadataSelection::ALL),
+        self_calibration: Some(calibration),
+        ..options.clone()
+    };
+    let mut report = process_scanned_with_sink(
+        rescanned,
+        output,
+        predictor,
+        &second_options,
+        |done, total| on_window(Pass::Calibrated, done, total),
+        sink,
+    )?;
+    // The log's own warnings come again from the second pass; the first pass's others are kept.
+    let mut warnings: Vec<String> = first
+        .warnings
+        .into_iter()
+        .filter(|w| !report.warnings.contains(w))
+        .map(|w| format!("discovery pass: {w}"))
+        .collect();
+    if let Some(calibration) = &report.self_calibration {
+        let fallback = calibration.fallback_channels();
+        if !fallback.is_empty() {
+            warnings.push(format!(
+                "discovery found no camera of their own for {}: their mountings are the means of their frames' rig raymaps",
+                fallback.join(", ")
+            ));
+        }
+    }
+    warnings.append(&mut report.warnings);
+    report.warnings = warnings;
+    Ok(report)
+}
+
+/// Where the first pass of [`process_self_calibrated`] writes: beside the output.
+fn first_pass_path(output: &Path) -> PathBuf {
+    let name = output
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "output".into());
+    output.with_file_name(format!(".{name}.discovery-pass.mcap"))
+}
+
 /// [`process_with_sink`] on a log already scanned.
 pub fn process_scanned_with_sink(
     scanned: ScannedLog,
@@ -330,6 +450,11 @@ pub fn process_scanned_with_sink(
     } = scanned;
     reader.require_cameras()?;
     if let Some(calibration) = &options.self_calibration {
+        if options.ego_length == EgoLength::Ground {
+            return Err(PipelineError::Input(
+                "--ego-length ground needs the log's own calibration: a discovered rig has no road to stand on".into(),
+            ));
+        }
         calibration
             .apply(&mut reader.info.cameras)
             .map_err(|why| PipelineError::Input(format!("discovered calibration: {why}")))?;
@@ -341,6 +466,10 @@ pub fn process_scanned_with_sink(
     let mut warnings: Vec<String> = info.warnings.clone();
     let reference = reference_camera(&info.cameras);
     let (metadata, metadata_reason) = match options.metadata {
+        Some(selection) if options.self_calibration.is_some() => (
+            selection,
+            format!("metadata {selection}: camera ids and times from the log, the rig discovered by a first pass"),
+        ),
         Some(selection) => (selection, format!("metadata {selection}: as requested")),
         None => MetadataSelection::default_for(&info.cameras, reference),
     };
@@ -490,12 +619,24 @@ pub fn process_scanned_with_sink(
         "poses and points are up to scale: no metric rig calibration with two or more cameras"
             .to_string()
     };
-    let rig_calibration =
+    let mut rig_calibration =
         state
             .calibration
             .estimate(&info.cameras, reference, rig.as_ref(), metric);
+    if options.self_calibration.is_some() {
+        // Against the discovered mountings the model was given, not against a log's.
+        for camera in &mut rig_calibration.cameras {
+            camera.audit = None;
+        }
+    }
     let camera_names: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
-    let discovered_rig = state.discovery.take().map(|d| d.finish(&camera_names));
+    let discovered_rig = match state.discovery.take() {
+        Some(discovery) => Some(discovery.finish(&camera_names)),
+        None => options
+            .self_calibration
+            .as_ref()
+            .and_then(|c| c.discovered_rig.clone()),
+    };
     let total_s = started.elapsed().as_secs_f64();
     times.total_s = total_s;
     let mut report = ProcessReport {
@@ -529,6 +670,7 @@ pub fn process_scanned_with_sink(
         alignment: state.alignment,
         rig_calibration,
         discovered_rig,
+        self_calibration: options.self_calibration.clone(),
         warnings,
         times: times.clone(),
         images_per_s: 0.0,
@@ -557,6 +699,19 @@ pub fn process_scanned_with_sink(
             BTreeMap::from([("calibration".to_string(), to_json(&report.rig_calibration))]),
         ),
     ];
+    if let Some(calibration) = &report.self_calibration {
+        records.push((
+            "rig3r.self_calibration".to_string(),
+            BTreeMap::from([
+                ("channels".to_string(), to_json(&calibration.channels)),
+                ("units".to_string(), calibration.units.clone()),
+                (
+                    "first_pass_s".to_string(),
+                    format!("{:.3}", calibration.first_pass_s),
+                ),
+            ]),
+        ));
+    }
     if let Some(rig) = &report.discovered_rig {
         records.push((
             "rig3r.discovered_rig".to_string(),

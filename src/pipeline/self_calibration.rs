@@ -16,7 +16,7 @@ use serde::Serialize;
 use crate::camera::Intrinsics;
 use crate::discovery::DiscoveredRig;
 use crate::log::CameraStream;
-use crate::pipeline::RigCalibration;
+use crate::pipeline::{ProcessReport, RigCalibration};
 
 /// Frame every discovered mounting is given in (camera 0 of the discovery).
 pub const DISCOVERED_RIG_FRAME: &str = "rig3r_discovered_rig";
@@ -68,10 +68,15 @@ pub struct ChannelCalibration {
 #[derive(Debug, Clone, Serialize)]
 pub struct SelfCalibration {
     pub channels: Vec<ChannelCalibration>,
+    /// The first pass's discovered rig, written to the output with the second pass's results.
+    #[serde(skip)]
+    pub discovered_rig: Option<DiscoveredRig>,
     /// Whether the mountings are in metres ("rig units" otherwise: the mean
     /// distance of the other cameras from camera 0 is 1).
     pub metric: bool,
     pub units: String,
+    /// Seconds the first (discovery) pass took.
+    pub first_pass_s: f64,
 }
 
 impl SelfCalibration {
@@ -171,9 +176,24 @@ impl SelfCalibration {
         }
         Ok(SelfCalibration {
             channels,
+            discovered_rig: Some(rig.clone()),
             metric: rig.metric,
             units: rig.units.clone(),
+            first_pass_s: 0.0,
         })
+    }
+
+    /// From a first pass's report (metadata none): its discovered rig and
+    /// its per-channel rig raymap means.
+    pub fn from_report(
+        first_pass: &ProcessReport,
+        cameras: &[CameraStream],
+    ) -> Result<SelfCalibration, String> {
+        let rig = first_pass
+            .discovered_rig
+            .as_ref()
+            .ok_or("the first pass discovered no rig (it was given the rig metadata)")?;
+        SelfCalibration::from_discovery(rig, &first_pass.rig_calibration, cameras)
     }
 
     /// Channels whose mounting came from the per-channel estimate.
@@ -288,4 +308,223 @@ fn estimate_in_discovered_frame(
             })
         })
         .collect())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::discovery::{DiscoveredCamera, DiscoveryConfig, FrameAssignment};
+    use crate::pipeline::calibration::RigCameraEstimate;
+    use crate::rig::sync::tests::camera;
+    use crate::rig::{MetadataSelection, RigGeometry};
+    use nalgebra::Vector3;
+
+    const CHANNELS: [&str; 3] = ["front", "left", "right"];
+
+    /// Mountings in a frame that is not any camera's: the pass must not assume one.
+    fn truth() -> [Isometry3<f64>; 3] {
+        let yaw = |deg: f64| UnitQuaternion::from_axis_angle(&Vector3::y_axis(), deg.to_radians());
+        [
+            Isometry3::from_parts(Translation3::new(0.1, 0.0, 0.0), yaw(5.0)),
+            Isometry3::from_parts(Translation3::new(-0.9, 0.0, 0.2), yaw(-60.0)),
+            Isometry3::from_parts(Translation3::new(1.1, 0.1, -0.1), yaw(70.0)),
+        ]
+    }
+
+    fn discovered_camera(id: usize, rig_from_cam: &Isometry3<f64>) -> DiscoveredCamera {
+        let q = rig_from_cam.rotation;
+        let t = rig_from_cam.translation.vector;
+        DiscoveredCamera {
+            id,
+            frames: 4,
+            translation: [t.x, t.y, t.z],
+            rotation_xyzw: [q.i, q.j, q.k, q.w],
+            focal_per_width: Some(0.8),
+            rotation_spread_deg: 0.0,
+            log_camera: None,
+            log_camera_share_percent: None,
+        }
+    }
+
+    /// A discovery whose camera `k` holds the frames of channel `order[k]`
+    /// (4 each), and, with `merged`, channel 2's frames in camera 1 too.
+    fn discovery(order: [usize; 3], merged: bool) -> DiscoveredRig {
+        let truth = truth();
+        let count = if merged { 2 } else { 3 };
+        let cameras = (0..count)
+            .map(|k| discovered_camera(k, &truth[order[k]]))
+            .collect();
+        let mut frames = Vec::new();
+        for (channel, name) in CHANNELS.iter().enumerate() {
+            let camera = order
+                .iter()
+                .position(|&c| c == channel)
+                .unwrap()
+                .min(count - 1);
+            for t in 0..4u64 {
+                frames.push(FrameAssignment {
+                    timestamp_ns: t,
+                    log_camera: name.to_string(),
+                    camera: Some(camera),
+                });
+            }
+        }
+        DiscoveredRig {
+            cameras,
+            metric: false,
+            units: "rig units".into(),
+            windows: 1,
+            channel_agreement_percent: None,
+            dropped_cameras: 0,
+            absorbed_cameras: 0,
+            frames,
+            clustering: DiscoveryConfig::default(),
+        }
+    }
+
+    /// The run's per-channel means: the truth seen from channel 0, at half the scale.
+    fn channel_means() -> RigCalibration {
+        let truth = truth();
+        let cameras = CHANNELS
+            .iter()
+            .enumerate()
+            .map(|(c, name)| {
+                let mut ref_from_cam = truth[0].inverse() * truth[c];
+                ref_from_cam.translation.vector *= 0.5;
+                let (q, t) = (ref_from_cam.rotation, ref_from_cam.translation.vector);
+                RigCameraEstimate {
+                    name: name.to_string(),
+                    frame_id: name.to_string(),
+                    frames: 4,
+                    samples: 4,
+                    translation: Some([t.x, t.y, t.z]),
+                    rotation_xyzw: Some([q.i, q.j, q.k, q.w]),
+                    fx: Some(50.0),
+                    fy: Some(50.0),
+                    audit: None,
+                }
+            })
+            .collect();
+        RigCalibration {
+            reference_camera: "front".into(),
+            metric: false,
+            cameras,
+        }
+    }
+
+    fn streams() -> Vec<CameraStream> {
+        CHANNELS
+            .iter()
+            .map(|n| camera(n, vec![0, 1, 2, 3]))
+            .collect()
+    }
+
+    /// Channel c's mounting seen from channel 0, as the second pass's rig raymaps see it.
+    fn ref_from_cam(calibration: &SelfCalibration, c: usize) -> Isometry3<f64> {
+        calibration.channels[0].rig_from_cam.inverse() * calibration.channels[c].rig_from_cam
+    }
+
+    fn assert_close(a: &Isometry3<f64>, b: &Isometry3<f64>, what: &str) {
+        let angle = a.rotation.angle_to(&b.rotation).to_degrees();
+        let offset = (a.translation.vector - b.translation.vector).norm();
+        assert!(
+            angle < 1e-6 && offset < 1e-9,
+            "{what}: {angle} deg, {offset}"
+        );
+    }
+
+    #[test]
+    fn each_channel_takes_the_discovered_camera_that_holds_its_frames() {
+        let mut cameras = streams();
+        let calibration = SelfCalibration::from_discovery(
+            &discovery([2, 0, 1], false),
+            &channel_means(),
+            &cameras,
+        )
+        .unwrap();
+        let truth = truth();
+        for (c, channel) in calibration.channels.iter().enumerate() {
+            assert_eq!(channel.source, MountingSource::Discovered);
+            assert_close(&channel.rig_from_cam, &truth[c], channel.channel.as_str());
+            assert!(!channel.intrinsics_from_log);
+            assert!((channel.intrinsics.fx - 0.8 * f64::from(cameras[c].width)).abs() < 1e-9);
+        }
+        assert_eq!(
+            calibration
+                .channels
+                .iter()
+                .map(|c| c.discovered_camera)
+                .collect::<Vec<_>>(),
+            vec![Some(1), Some(2), Some(0)]
+        );
+        assert!(calibration.fallback_channels().is_empty());
+        // Applied, the log gives the rig metadata the second pass needs, with the discovered mountings.
+        assert_eq!(
+            MetadataSelection::default_for(&cameras, 0).0,
+            MetadataSelection::NONE
+        );
+        calibration.apply(&mut cameras).unwrap();
+        assert_eq!(
+            MetadataSelection::default_for(&cameras, 0).0,
+            MetadataSelection::ALL
+        );
+        let rig = RigGeometry::from_cameras(&cameras, 0);
+        for c in 1..3 {
+            let expected = truth[0].inverse() * truth[c];
+            assert_close(&rig.ref_from_cam[c].unwrap(), &expected, CHANNELS[c]);
+        }
+    }
+
+    #[test]
+    fn a_channel_merged_into_another_takes_its_own_frames_mean_in_the_discovered_frame() {
+        let calibration = SelfCalibration::from_discovery(
+            &discovery([0, 1, 2], true),
+            &channel_means(),
+            &streams(),
+        )
+        .unwrap();
+        assert_eq!(calibration.fallback_channels(), vec!["right"]);
+        let right = &calibration.channels[2];
+        assert_eq!(
+            (right.source, right.discovered_camera),
+            (MountingSource::ChannelEstimate, None)
+        );
+        // Moved through the front channel's discovered mounting and scaled by the left channel's
+        // distance ratio (2: the means are at half scale), it lands on the truth.
+        let truth = truth();
+        assert_close(
+            &ref_from_cam(&calibration, 2),
+            &(truth[0].inverse() * truth[2]),
+            "right",
+        );
+        assert_close(
+            &right.rig_from_cam,
+            &truth[2],
+            "right in the discovered frame",
+        );
+    }
+
+    #[test]
+    fn no_calibration_without_a_mounting_for_every_channel() {
+        let mut means = channel_means();
+        means.cameras[2].rotation_xyzw = None;
+        let error =
+            SelfCalibration::from_discovery(&discovery([0, 1, 2], true), &means, &streams())
+                .unwrap_err();
+        assert!(
+            error.contains("right") && error.contains("2 camera(s) for 3 channels"),
+            "{error}"
+        );
+        // A channel list that is not the log's is refused, not applied in the wrong order.
+        let calibration = SelfCalibration::from_discovery(
+            &discovery([0, 1, 2], false),
+            &channel_means(),
+            &streams(),
+        )
+        .unwrap();
+        let mut swapped = streams();
+        swapped.swap(1, 2);
+        assert!(calibration.apply(&mut swapped).is_err());
+        assert!(calibration.apply(&mut streams()[..2].to_vec()).is_err());
+    }
 }
