@@ -364,7 +364,7 @@ pub fn process_self_calibrated(
         .as_ref()
         .map_err(|e| e.to_string())
         .and_then(|log| SelfCalibration::from_report(&first, &log.reader.info.cameras));
-    let (rescanned, mut calibration) = match (rescanned, calibration) {
+    let (rescanned, calibration) = match (rescanned, calibration) {
         (Ok(log), Ok(calibration)) => (log, calibration),
         (_, Err(why)) => {
             // Keep the first pass's result rather than nothing.
@@ -385,7 +385,6 @@ pub fn process_self_calibrated(
         }
     };
     let _ = std::fs::remove_file(&scratch);
-    calibration.first_pass_s = first.times.total_s;
     let second_options = ProcessOptions {
         metadata: Some(MetadataSelection::ALL),
         self_calibration: Some(calibration),
@@ -623,10 +622,15 @@ pub fn process_scanned_with_sink(
         state
             .calibration
             .estimate(&info.cameras, reference, rig.as_ref(), metric);
-    if options.self_calibration.is_some() {
-        // Against the discovered mountings the model was given, not against a log's.
-        for camera in &mut rig_calibration.cameras {
-            camera.audit = None;
+    if let Some(calibration) = &options.self_calibration {
+        // Given the discovered rig, the rig raymaps echo it: the discovery
+        // pass's estimate from the images alone is the one to report.
+        match &calibration.first_pass_rig_calibration {
+            Some(first_pass) => rig_calibration = first_pass.clone(),
+            None => rig_calibration
+                .cameras
+                .iter_mut()
+                .for_each(|c| c.audit = None),
         }
     }
     let camera_names: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();

@@ -55,11 +55,11 @@ pub struct ChannelCalibration {
     /// the channel's assigned frames that went to it.
     pub discovered_camera: Option<usize>,
     pub share_percent: f64,
-    /// Mounting in the discovered rig frame (`DiscoveredRig::units`).
-    #[serde(skip)]
+    /// Mounting in the discovered rig frame (`DiscoveredRig::units`), as
+    /// `translation` and `rotation_xyzw`.
+    #[serde(serialize_with = "serialize_pose")]
     pub rig_from_cam: Isometry3<f64>,
     /// The log's intrinsics where it has them, else from the discovered focal length.
-    #[serde(skip)]
     pub intrinsics: Intrinsics,
     pub intrinsics_from_log: bool,
 }
@@ -77,6 +77,23 @@ pub struct SelfCalibration {
     pub units: String,
     /// Seconds the first (discovery) pass took.
     pub first_pass_s: f64,
+    /// The first pass's rig calibration from the images alone (audited
+    /// against the log's where it has one): the run reports it, since the
+    /// second pass is given its rig and would only echo it back.
+    #[serde(skip)]
+    pub first_pass_rig_calibration: Option<RigCalibration>,
+}
+
+fn serialize_pose<S: serde::Serializer>(
+    pose: &Isometry3<f64>,
+    serializer: S,
+) -> Result<S::Ok, S::Error> {
+    use serde::ser::SerializeStruct;
+    let (t, q) = (pose.translation.vector, pose.rotation);
+    let mut out = serializer.serialize_struct("Pose", 2)?;
+    out.serialize_field("translation", &[t.x, t.y, t.z])?;
+    out.serialize_field("rotation_xyzw", &[q.i, q.j, q.k, q.w])?;
+    out.end()
 }
 
 impl SelfCalibration {
@@ -180,6 +197,7 @@ impl SelfCalibration {
             metric: rig.metric,
             units: rig.units.clone(),
             first_pass_s: 0.0,
+            first_pass_rig_calibration: None,
         })
     }
 
@@ -193,7 +211,11 @@ impl SelfCalibration {
             .discovered_rig
             .as_ref()
             .ok_or("the first pass discovered no rig (it was given the rig metadata)")?;
-        SelfCalibration::from_discovery(rig, &first_pass.rig_calibration, cameras)
+        let mut calibration =
+            SelfCalibration::from_discovery(rig, &first_pass.rig_calibration, cameras)?;
+        calibration.first_pass_s = first_pass.times.total_s;
+        calibration.first_pass_rig_calibration = Some(first_pass.rig_calibration.clone());
+        Ok(calibration)
     }
 
     /// Channels whose mounting came from the per-channel estimate.
