@@ -685,7 +685,7 @@ fn run(cli: Cli) -> Result<()> {
                 }
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
-                if bar.is_hidden() && (done % 10 == 0 || done == total) {
+                if bar.is_hidden() && (done.is_multiple_of(10) || done == total) {
                     let what = if first { " (discovering the rig)" } else { "" };
                     tracing::info!("process: {done}/{total} windows{what}");
                 }
