@@ -335,12 +335,13 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
                 .collect();
             assert!(leftovers.is_empty(), "case {index}: {leftovers:?}");
         }
-        // The calibration audit is printed per camera where the log has a calibration.
+        // The calibration audit is printed per camera where the log has a calibration (with
+        // --self-calibrate it is the discovery pass's estimate that is audited).
         let stdout = String::from_utf8_lossy(&output.stdout);
         let audited = stdout.contains("rig calibration from the images against the log's");
         assert_eq!(
             audited,
-            log == calibrated.as_path() && !two_pass,
+            log == calibrated.as_path(),
             "case {index}: {stdout}"
         );
         if audited {
