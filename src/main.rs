@@ -129,7 +129,7 @@ enum Command {
         metadata: Option<rig3r::rig::MetadataSelection>,
         /// Discover the rig in a first pass (the metadata-free model, no metadata), then run
         /// the model given each frame's channel, its timestamp and the discovered mountings.
-        /// The default for a log of two or more cameras without calibration when no model
+        /// The default for a log without calibration when no model
         /// is named (`--metadata none` runs the first pass alone).
         #[arg(long, conflicts_with_all = ["metadata", "random_weights", "ground_truth_raymaps"])]
         self_calibrate: bool,
@@ -378,12 +378,12 @@ fn shipped_model_for(
     dir
 }
 
-/// Whether a log of two or more cameras lacks the rig calibration the
-/// model's rig metadata needs (the case `process` self-calibrates by default).
+/// Whether a log lacks the calibration the model's rig metadata needs
+/// (the case `process` self-calibrates by default; for one camera, its intrinsics).
 fn without_rig_calibration(info: &rig3r::log::LogInfo) -> bool {
     use rig3r::rig::MetadataSelection;
     let reference = rig3r::rig::reference_camera(&info.cameras);
-    info.cameras.len() >= 2
+    !info.cameras.is_empty()
         && MetadataSelection::default_for(&info.cameras, reference).0 == MetadataSelection::NONE
 }
 
@@ -620,7 +620,7 @@ fn run(cli: Cli) -> Result<()> {
                 road_z_m: road_z,
                 ..Default::default()
             };
-            // Two passes where asked, or by default for a multi-camera log without calibration
+            // Two passes where asked, or by default for a log without calibration
             // run with the shipped models.
             let auto_self_calibrate = metadata.is_none()
                 && explicit_model.is_none()

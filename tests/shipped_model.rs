@@ -274,11 +274,17 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         ..config
     };
     synthesize(&without_calibration, &bare, |_, _| {}).unwrap();
+    let mono_bare = dir.path().join("mono-bare.mcap");
+    let mono = rig3r::synth::SynthConfig {
+        rig: rig3r::synth::RigPreset::Mono,
+        ..without_calibration
+    };
+    synthesize(&mono, &mono_bare, |_, _| {}).unwrap();
     let models = Path::new(env!("CARGO_MANIFEST_DIR")).join("models");
     // (log, extra arguments, the model that must run, the metadata it gets)
     // Without calibration `process` discovers the rig with the metadata-free model, then
     // runs the default given it ("self_calibration"); --metadata none is the first pass alone.
-    let cases: [(&Path, &[&str], &str, &str); 5] = [
+    let cases: [(&Path, &[&str], &str, &str); 6] = [
         (&calibrated, &[], "default", "all"),
         (
             &calibrated,
@@ -289,6 +295,7 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         (&bare, &[], "default", "all"),
         (&bare, &["--metadata", "none"], "metadata-free", "none"),
         (&calibrated, &["--self-calibrate"], "default", "all"),
+        (&mono_bare, &[], "default", "all"),
     ];
     for (index, (log, extra, expected_model, expected_metadata)) in cases.into_iter().enumerate() {
         let report_path = dir.path().join(format!("report-{index}.json"));
@@ -312,7 +319,8 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         let expected = models.join(expected_model).display().to_string();
         assert_eq!(report["model"], expected.as_str(), "case {index}");
         assert_eq!(report["metadata"], expected_metadata, "case {index}");
-        let two_pass = (log == bare.as_path() && extra.is_empty()) || extra == ["--self-calibrate"];
+        let two_pass =
+            (log != calibrated.as_path() && extra.is_empty()) || extra == ["--self-calibrate"];
         let calibration = &report["self_calibration"];
         assert_eq!(
             !calibration.is_null(),
@@ -321,7 +329,8 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         );
         if two_pass {
             let channels = calibration["channels"].as_array().expect("channels");
-            assert_eq!(channels.len(), 2, "case {index}");
+            let cameras = if log == mono_bare.as_path() { 1 } else { 2 };
+            assert_eq!(channels.len(), cameras, "case {index}");
             assert!(calibration["first_pass_s"].as_f64().unwrap() > 0.0);
             // The first pass's rig goes into the output, and its scratch file is gone.
             assert!(
