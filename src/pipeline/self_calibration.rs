@@ -6,7 +6,8 @@
 //! timestep's cameras as one rigid rig, as with a calibrated log.
 //!
 //! Discovery never sees channels; the second pass does. Each channel takes
-//! the discovered camera most of its frames were assigned to, one to one.
+//! the discovered camera most of its frames were assigned to, one to one; a
+//! channel left without one takes the mean of its own frames' rig raymaps.
 
 use std::collections::BTreeMap;
 
