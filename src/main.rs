@@ -129,8 +129,8 @@ enum Command {
         metadata: Option<rig3r::rig::MetadataSelection>,
         /// Discover the rig in a first pass (the metadata-free model, no metadata), then run
         /// the model given each frame's channel, its timestamp and the discovered mountings.
-        /// The default for a log without calibration when no model
-        /// is named (`--metadata none` runs the first pass alone).
+        /// The default for a log without calibration when no model is named and the
+        /// trajectory length is not from the road (`--metadata none` runs the first pass alone).
         #[arg(long, conflicts_with_all = ["metadata", "random_weights", "ground_truth_raymaps"])]
         self_calibrate: bool,
         /// Timesteps per window (default: as many as the frame budget allows).
@@ -626,6 +626,8 @@ fn run(cli: Cli) -> Result<()> {
                 && explicit_model.is_none()
                 && !random_weights
                 && !ground_truth_raymaps
+                // The road needs the log's base frame: such a run stays one pass, and warns.
+                && options.ego_length != rig3r::pipeline::EgoLength::Ground
                 && without_rig_calibration(&scanned.reader.info);
             let two_pass = self_calibrate || auto_self_calibrate;
             // --discovery, else the model directory's discovery.json, else the defaults.

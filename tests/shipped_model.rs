@@ -284,7 +284,7 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
     // (log, extra arguments, the model that must run, the metadata it gets)
     // Without calibration `process` discovers the rig with the metadata-free model, then
     // runs the default given it ("self_calibration"); --metadata none is the first pass alone.
-    let cases: [(&Path, &[&str], &str, &str); 6] = [
+    let cases: [(&Path, &[&str], &str, &str); 7] = [
         (&calibrated, &[], "default", "all"),
         (
             &calibrated,
@@ -296,6 +296,8 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         (&bare, &["--metadata", "none"], "metadata-free", "none"),
         (&calibrated, &["--self-calibrate"], "default", "all"),
         (&mono_bare, &[], "default", "all"),
+        // The road needs the log's base frame: one pass, as before self-calibration.
+        (&bare, &["--ego-length", "ground"], "metadata-free", "none"),
     ];
     for (index, (log, extra, expected_model, expected_metadata)) in cases.into_iter().enumerate() {
         let report_path = dir.path().join(format!("report-{index}.json"));

@@ -337,6 +337,10 @@ pub fn process_self_calibrated(
     mut on_window: impl FnMut(Pass, usize, usize),
     sink: &mut dyn WindowSink,
 ) -> Result<ProcessReport, PipelineError> {
+    if options.ego_length == EgoLength::Ground {
+        // Refused before the first pass, not after it.
+        return Err(ground_needs_calibration());
+    }
     let input = scanned.reader.info.path.clone();
     let scratch = first_pass_path(output);
     let first_options = ProcessOptions {
@@ -419,6 +423,13 @@ pub fn process_self_calibrated(
     Ok(report)
 }
 
+fn ground_needs_calibration() -> PipelineError {
+    PipelineError::Input(
+        "--ego-length ground needs the log's own calibration: a discovered rig has no road to stand on"
+            .into(),
+    )
+}
+
 /// Where the first pass of [`process_self_calibrated`] writes: beside the output.
 fn first_pass_path(output: &Path) -> PathBuf {
     let name = output
@@ -450,9 +461,7 @@ pub fn process_scanned_with_sink(
     reader.require_cameras()?;
     if let Some(calibration) = &options.self_calibration {
         if options.ego_length == EgoLength::Ground {
-            return Err(PipelineError::Input(
-                "--ego-length ground needs the log's own calibration: a discovered rig has no road to stand on".into(),
-            ));
+            return Err(ground_needs_calibration());
         }
         calibration
             .apply(&mut reader.info.cameras)
