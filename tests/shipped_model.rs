@@ -114,6 +114,17 @@ fn eval_without_model_scores_each_row_with_the_model_process_picks() {
             model.display()
         );
     }
+    // Self-calibration: the metadata-free model's discovered rig, given to the default.
+    let row = report.pose_row("discovered").expect("the discovered row");
+    assert_eq!(row.model, model_dir().display().to_string());
+    let measured = row.metrics.as_ref().expect("metrics").maa30;
+    let recorded = default_card["shipped_models"]["discovered"]
+        .as_f64()
+        .unwrap();
+    assert!(
+        (measured - recorded).abs() < 0.05,
+        "discovered: mAA@30 {measured}, the default's card-check records {recorded}"
+    );
     assert!(
         report.predictor.contains("metadata-free"),
         "{}",
