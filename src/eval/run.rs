@@ -809,9 +809,8 @@ fn evaluate_loaded(
         let (truth, info, log_notes) = GroundTruth::load(path)?;
         notes.extend(log_notes);
         let cameras = info.cameras.len();
-        // The metadata-none run's discovered rig, for the "discovered" setting.
-        let mut discovered_rig = None;
-        let mut estimated_rig = None;
+        // The metadata-none run's report: the first pass of the "discovered" setting.
+        let mut first_pass = None;
         for Setting {
             label,
             method,
@@ -858,14 +857,14 @@ fn evaluate_loaded(
                 ..Default::default()
             };
             let self_calibration = if label == "discovered" {
-                let (Some(rig), Some(estimate)) = (&discovered_rig, &estimated_rig) else {
+                let Some(first_pass) = &first_pass else {
                     notes.push(format!(
-                        "{} metadata {label}: skipped: no rig was discovered",
+                        "{} metadata {label}: skipped: no metadata-none run",
                         path.display()
                     ));
                     continue;
                 };
-                match SelfCalibration::from_discovery(rig, estimate, &info.cameras) {
+                match SelfCalibration::from_report(first_pass, &info.cameras) {
                     Ok(calibration) => Some(calibration),
                     Err(why) => {
                         notes.push(format!(
@@ -909,8 +908,7 @@ fn evaluate_loaded(
                 report.times.total_s
             ));
             if label == "none" {
-                discovered_rig = report.discovered_rig.clone();
-                estimated_rig = Some(report.rig_calibration.clone());
+                first_pass = Some(report.clone());
             }
             let mut scores = sink.scores;
             for note in scores.notes.drain(..) {

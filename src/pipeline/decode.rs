@@ -67,6 +67,12 @@ impl WindowCameras {
 /// Horizontal field of view assumed when neither the raymap nor the log gives intrinsics.
 const ASSUMED_HFOV_DEG: f64 = 60.0;
 
+/// Centred intrinsics with the assumed horizontal field of view.
+pub(crate) fn assumed_fov_intrinsics(width: u32, height: u32) -> Intrinsics {
+    let focal = f64::from(width) / 2.0 / (ASSUMED_HFOV_DEG.to_radians() / 2.0).tan();
+    Intrinsics::centered(width, height, focal, focal)
+}
+
 /// Camera from a raymap: intrinsics and pose in closed form; when the rays do not fit a pinhole
 /// camera (an untrained model, say), the rotation alone with `fallback` intrinsics.
 fn recover_or_assume(
@@ -117,10 +123,10 @@ pub fn decode_window(
             .iter()
             .map(|&v| if v > 0 { 1.0 } else { 0.0 })
             .collect();
-        let fallback = frame.model_intrinsics.clone().unwrap_or_else(|| {
-            let focal = w as f64 / 2.0 / (ASSUMED_HFOV_DEG.to_radians() / 2.0).tan();
-            Intrinsics::centered(w as u32, h as u32, focal, focal)
-        });
+        let fallback = frame
+            .model_intrinsics
+            .clone()
+            .unwrap_or_else(|| assumed_fov_intrinsics(w as u32, h as u32));
         let decoded = Raymap::from_f32(w, h, &prediction.pose_raymap)
             .and_then(|raymap| recover_or_assume(&raymap, &weights, &fallback));
         let pose = match decoded {

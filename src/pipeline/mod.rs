@@ -363,14 +363,16 @@ pub fn process_self_calibrated(
             return Err(e);
         }
     };
-    let rescanned = ScannedLog::open(&input);
-    let calibration = rescanned
-        .as_ref()
-        .map_err(|e| e.to_string())
-        .and_then(|log| SelfCalibration::from_report(&first, &log.reader.info.cameras));
-    let (rescanned, calibration) = match (rescanned, calibration) {
-        (Ok(log), Ok(calibration)) => (log, calibration),
-        (_, Err(why)) => {
+    let rescanned = match ScannedLog::open(&input) {
+        Ok(log) => log,
+        Err(e) => {
+            let _ = std::fs::remove_file(&scratch);
+            return Err(e);
+        }
+    };
+    let calibration = match SelfCalibration::from_report(&first, &rescanned.reader.info.cameras) {
+        Ok(calibration) => calibration,
+        Err(why) => {
             // Keep the first pass's result rather than nothing.
             std::fs::rename(&scratch, output).map_err(|source| PipelineError::Io {
                 path: output.to_path_buf(),
@@ -378,14 +380,10 @@ pub fn process_self_calibrated(
             })?;
             let mut report = first;
             report.output = output.display().to_string();
-            report
-                .warnings
-                .push(format!("no calibration from the discovered rig ({why}): this output is the metadata-none pass"));
+            report.warnings.push(format!(
+                "no calibration from the discovered rig ({why}): this output is the metadata-none pass"
+            ));
             return Ok(report);
-        }
-        (Err(e), Ok(_)) => {
-            let _ = std::fs::remove_file(&scratch);
-            return Err(e);
         }
     };
     let _ = std::fs::remove_file(&scratch);

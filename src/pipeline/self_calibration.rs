@@ -22,19 +22,16 @@ use crate::pipeline::{ProcessReport, RigCalibration};
 /// Frame every discovered mounting is given in (camera 0 of the discovery).
 pub const DISCOVERED_RIG_FRAME: &str = "rig3r_discovered_rig";
 
-/// Horizontal field of view (degrees) assumed for a channel without
-/// intrinsics in the log whose discovered camera has no focal length either.
-const ASSUMED_HFOV_DEG: f64 = 60.0;
-
-/// Centred pinhole intrinsics from a focal length over image width, or the
-/// assumed field of view without one.
+/// Centred pinhole intrinsics from a focal length over image width, or
+/// decoding's assumed field of view without one.
 fn assumed_intrinsics(stream: &CameraStream, focal_per_width: Option<f64>) -> Intrinsics {
-    let width = f64::from(stream.width);
-    let focal = focal_per_width
-        .filter(|f| f.is_finite() && *f > 0.0)
-        .map(|f| f * width)
-        .unwrap_or_else(|| 0.5 * width / (0.5 * ASSUMED_HFOV_DEG.to_radians()).tan());
-    Intrinsics::centered(stream.width, stream.height, focal, focal)
+    match focal_per_width.filter(|f| f.is_finite() && *f > 0.0) {
+        Some(f) => {
+            let focal = f * f64::from(stream.width);
+            Intrinsics::centered(stream.width, stream.height, focal, focal)
+        }
+        None => super::decode::assumed_fov_intrinsics(stream.width, stream.height),
+    }
 }
 
 /// Where a channel's mounting came from.
@@ -307,7 +304,7 @@ fn estimate_in_discovered_frame(
         ));
     };
     let rig_from_ref = rig.cameras[reference_camera].rig_from_cam();
-    let mut ratios: Vec<f64> = (0..cameras.len())
+    let ratios = (0..cameras.len())
         .filter(|&c| c != reference)
         .filter_map(|c| {
             let (camera, _) = camera_of[c]?;
@@ -316,12 +313,10 @@ fn estimate_in_discovered_frame(
                 .vector
                 .norm();
             let estimated = estimated[c]?.translation.vector.norm();
-            (estimated > 1e-9 && discovered.is_finite()).then(|| discovered / estimated)
-        })
-        .collect();
-    ratios.sort_by(f64::total_cmp);
+            (estimated > 1e-9).then(|| discovered / estimated)
+        });
     // Without a channel to compare, both are normalized to a mean distance of 1.
-    let scale = ratios.get(ratios.len() / 2).copied().unwrap_or(1.0);
+    let scale = crate::util::stats::median(ratios).unwrap_or(1.0);
     Ok(estimated
         .iter()
         .map(|pose| {
