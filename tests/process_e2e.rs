@@ -412,3 +412,128 @@ fn log_without_synchronized_frames_is_a_clear_error() {
         Err(e) => assert!(e.to_string().contains("short.mcap"), "{e}"),
     }
 }
+
+/// Counts what a run hands its sink.
+#[derive(Default)]
+struct CountingSink {
+    windows: usize,
+    placed: usize,
+}
+
+impl rig3r::pipeline::WindowSink for CountingSink {
+    fn window(
+        &mut self,
+        output: &rig3r::pipeline::WindowOutput<'_>,
+    ) -> Result<(), rig3r::pipeline::PipelineError> {
+        self.windows += 1;
+        self.placed += output.placed.len();
+        Ok(())
+    }
+}
+
+fn textured_jpeg(shade: u8) -> Vec<u8> {
+    let image = image::RgbImage::from_fn(32, 24, |x, y| {
+        image::Rgb([shade, (x * 7) as u8, ((x + y) * 5) as u8])
+    });
+    let mut bytes = Vec::new();
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut bytes, 90)
+        .encode_image(&image)
+        .unwrap();
+    bytes
+}
+
+#[test]
+fn self_calibration_without_a_mounting_keeps_the_first_pass_and_gives_it_to_the_sink() {
+    use rig3r::log::write::{MessageType, TypedWriter};
+    use rig3r::log::WireEncoding;
+    use rig3r::pipeline::{process_self_calibrated, ScannedLog};
+    // No calibration, and no rear frame decodes (each is cut off after 40
+    // bytes): discovery never sees the rear camera, so no mounting can be
+    // found for it.
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("rear-broken.mcap");
+    let file = std::io::BufWriter::new(std::fs::File::create(&input).unwrap());
+    let mut writer = TypedWriter::new(file, WireEncoding::Protobuf).unwrap();
+    let front = writer
+        .channel("/camera/front/compressed", MessageType::CompressedImage)
+        .unwrap();
+    let rear = writer
+        .channel("/camera/rear/compressed", MessageType::CompressedImage)
+        .unwrap();
+    for i in 0..12u64 {
+        let t = 1_000_000_000 + i * 100_000_000;
+        writer
+            .compressed_image(front, t, "cam_front", "jpeg", &textured_jpeg(i as u8 * 20))
+            .unwrap();
+    }
+    for i in 0..12u64 {
+        let t = 1_000_000_000 + i * 100_000_000;
+        let mut broken = textured_jpeg(255 - i as u8 * 20);
+        broken.truncate(40);
+        writer
+            .compressed_image(rear, t, "cam_rear", "jpeg", &broken)
+            .unwrap();
+    }
+    writer.finish().unwrap();
+
+    for with_sink in [false, true] {
+        let output = dir.path().join(format!("out-{with_sink}.mcap"));
+        let scanned = ScannedLog::open(&input).unwrap();
+        let (mut discoverer, mut predictor) = (random_predictor(1), random_predictor(2));
+        let options = ProcessOptions::default();
+        let mut sink = CountingSink::default();
+        let report = if with_sink {
+            process_self_calibrated(
+                scanned,
+                &output,
+                &mut discoverer,
+                &options,
+                &mut predictor,
+                &options,
+                |_, _, _| {},
+                &mut sink,
+            )
+        } else {
+            process_self_calibrated(
+                scanned,
+                &output,
+                &mut discoverer,
+                &options,
+                &mut predictor,
+                &options,
+                |_, _, _| {},
+                &mut (),
+            )
+        }
+        .unwrap();
+        assert_eq!(report.metadata, "none");
+        assert!(
+            report.warnings.iter().any(|w| w
+                .contains("no calibration from the discovered rig")
+                && w.contains("rear")),
+            "{:?}",
+            report.warnings
+        );
+        assert!(report.windows > 0 && report.frames_posed > 0);
+        assert_eq!(report.output, output.display().to_string());
+        // The first pass's output is the output, and no scratch file is left.
+        let topics = messages_by_topic(&output);
+        assert!(
+            topics.keys().any(|t| t.starts_with("/rig3r/")),
+            "{:?}",
+            topics.keys()
+        );
+        assert!(topics.contains_key("/camera/rear/compressed"));
+        let left: Vec<String> = std::fs::read_dir(dir.path())
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|name| name.contains("discovery-pass"))
+            .collect();
+        assert!(left.is_empty(), "{left:?}");
+        if with_sink {
+            // The sink saw the first pass, run again for it.
+            assert_eq!(sink.windows, report.windows);
+            assert_eq!(sink.placed as u64, report.frames_posed);
+        }
+    }
+}

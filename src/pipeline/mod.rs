@@ -255,12 +255,21 @@ pub struct WindowOutput<'a> {
 /// Receives every window of a run as it completes (see [`process_with_sink`]).
 pub trait WindowSink {
     fn window(&mut self, output: &WindowOutput<'_>) -> Result<(), PipelineError>;
+    /// Whether the sink keeps what it is given. A run that keeps an earlier
+    /// pass as its result (`process_self_calibrated`'s fallback) runs that
+    /// pass again for a sink that does, since the sink saw none of it.
+    fn keeps_windows(&self) -> bool {
+        true
+    }
 }
 
 /// No sink.
 impl WindowSink for () {
     fn window(&mut self, _: &WindowOutput<'_>) -> Result<(), PipelineError> {
         Ok(())
+    }
+    fn keeps_windows(&self) -> bool {
+        false
     }
 }
 
@@ -325,7 +334,8 @@ pub enum Pass {
 /// `predictor` with every frame's channel and timestamp and the discovered
 /// mountings as rig metadata (`self_calibration`), and writes `output`. Where
 /// no calibration can be made of the first pass (a channel without frames,
-/// say), its own output is kept as `output`, with a warning that says why.
+/// say), its own output is kept as `output`, with a warning that says why;
+/// a `sink` that keeps its windows then gets the first pass, run again.
 #[allow(clippy::too_many_arguments)]
 pub fn process_self_calibrated(
     scanned: ScannedLog,
@@ -374,12 +384,26 @@ pub fn process_self_calibrated(
         Ok(calibration) => calibration,
         Err(why) => {
             // Keep the first pass's result rather than nothing.
-            std::fs::rename(&scratch, output).map_err(|source| PipelineError::Io {
-                path: output.to_path_buf(),
-                source,
-            })?;
-            let mut report = first;
-            report.output = output.display().to_string();
+            let mut report = if sink.keeps_windows() {
+                // The sink (a Rerun recording, say) saw none of the first pass.
+                let _ = std::fs::remove_file(&scratch);
+                process_scanned_with_sink(
+                    rescanned,
+                    output,
+                    discoverer,
+                    &first_options,
+                    |done, total| on_window(Pass::Discovery, done, total),
+                    sink,
+                )?
+            } else {
+                std::fs::rename(&scratch, output).map_err(|source| PipelineError::Io {
+                    path: output.to_path_buf(),
+                    source,
+                })?;
+                let mut report = first;
+                report.output = output.display().to_string();
+                report
+            };
             report.warnings.push(format!(
                 "no calibration from the discovered rig ({why}): this output is the metadata-none pass"
             ));
@@ -641,12 +665,14 @@ pub fn process_scanned_with_sink(
         }
     }
     let camera_names: Vec<String> = info.cameras.iter().map(|c| c.name.clone()).collect();
+    // The report holds the discovered rig once: a second pass's is moved out
+    // of its copy of the calibration.
+    let mut self_calibration = options.self_calibration.clone();
     let discovered_rig = match state.discovery.take() {
         Some(discovery) => Some(discovery.finish(&camera_names)),
-        None => options
-            .self_calibration
-            .as_ref()
-            .and_then(|c| c.discovered_rig.clone()),
+        None => self_calibration
+            .as_mut()
+            .and_then(|c| c.discovered_rig.take()),
     };
     let total_s = started.elapsed().as_secs_f64();
     times.total_s = total_s;
@@ -681,7 +707,7 @@ pub fn process_scanned_with_sink(
         alignment: state.alignment,
         rig_calibration,
         discovered_rig,
-        self_calibration: options.self_calibration.clone(),
+        self_calibration,
         warnings,
         times: times.clone(),
         images_per_s: 0.0,
