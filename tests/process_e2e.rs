@@ -462,17 +462,16 @@ fn self_calibration_without_a_mounting_keeps_the_first_pass_and_gives_it_to_the_
         .unwrap();
     for i in 0..12u64 {
         let t = 1_000_000_000 + i * 100_000_000;
-        writer
-            .compressed_image(front, t, "cam_front", "jpeg", &textured_jpeg(i as u8 * 20))
-            .unwrap();
-    }
-    for i in 0..12u64 {
-        let t = 1_000_000_000 + i * 100_000_000;
         let mut broken = textured_jpeg(255 - i as u8 * 20);
         broken.truncate(40);
-        writer
-            .compressed_image(rear, t, "cam_rear", "jpeg", &broken)
-            .unwrap();
+        for (channel, frame_id, data) in [
+            (front, "cam_front", textured_jpeg(i as u8 * 20)),
+            (rear, "cam_rear", broken),
+        ] {
+            writer
+                .compressed_image(channel, t, frame_id, "jpeg", &data)
+                .unwrap();
+        }
     }
     writer.finish().unwrap();
 
@@ -481,30 +480,19 @@ fn self_calibration_without_a_mounting_keeps_the_first_pass_and_gives_it_to_the_
         let scanned = ScannedLog::open(&input).unwrap();
         let (mut discoverer, mut predictor) = (random_predictor(1), random_predictor(2));
         let options = ProcessOptions::default();
-        let mut sink = CountingSink::default();
-        let report = if with_sink {
-            process_self_calibrated(
-                scanned,
-                &output,
-                &mut discoverer,
-                &options,
-                &mut predictor,
-                &options,
-                |_, _, _| {},
-                &mut sink,
-            )
-        } else {
-            process_self_calibrated(
-                scanned,
-                &output,
-                &mut discoverer,
-                &options,
-                &mut predictor,
-                &options,
-                |_, _, _| {},
-                &mut (),
-            )
-        }
+        let (mut sink, mut no_sink) = (CountingSink::default(), ());
+        let given: &mut dyn rig3r::pipeline::WindowSink =
+            if with_sink { &mut sink } else { &mut no_sink };
+        let report = process_self_calibrated(
+            scanned,
+            &output,
+            &mut discoverer,
+            &options,
+            &mut predictor,
+            &options,
+            |_, _, _| {},
+            given,
+        )
         .unwrap();
         assert_eq!(report.metadata, "none");
         assert!(
