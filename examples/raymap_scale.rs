@@ -73,8 +73,19 @@ fn main() -> anyhow::Result<()> {
     // The two terms of each raymap loss (before beta): the mean direction
     // error over on-image pixels and the mean centre error over frames.
     let (mut pose_terms, mut rig_terms) = (LossTerms::default(), LossTerms::default());
+    // Per camera count of a sample: its rig-raymap centre ratios and its
+    // different-timestep distance ratios (the calibrated gain per rig size).
+    let mut by_cameras: std::collections::BTreeMap<usize, (Vec<f64>, Vec<f64>)> =
+        Default::default();
     for step in 0..samples {
         let sample = source.sample(77, 500_000 + step, 0)?;
+        let cameras = sample
+            .frames
+            .iter()
+            .map(|f| f.camera)
+            .collect::<std::collections::BTreeSet<_>>()
+            .len();
+        let (rig_before, across_before) = (rig.len(), across_time.len());
         let prediction = model.forward(&sample.to_input(&device)?)?;
         let pixels = sample.height * sample.width;
         let pose_raymap: Vec<f32> = prediction.pose_raymap.flatten_all()?.to_vec1()?;
@@ -198,6 +209,23 @@ fn main() -> anyhow::Result<()> {
                 }
             }
         }
+        let group = by_cameras.entry(cameras).or_default();
+        group.0.extend_from_slice(&rig[rig_before..]);
+        group.1.extend_from_slice(&across_time[across_before..]);
+    }
+    println!("calibrated ego gain by camera count of the sample: cameras, samples' frame pairs, rig-raymap centres, different-timestep distances, gain");
+    for (cameras, (rig_ratios, across_ratios)) in &by_cameras {
+        let (Some(r), Some(a)) = (
+            median(rig_ratios.iter().copied()),
+            median(across_ratios.iter().copied()),
+        ) else {
+            continue;
+        };
+        println!(
+            "  {cameras}: {} pairs, {r:.2}, {a:.2}, gain {:.2}",
+            across_ratios.len(),
+            r / a
+        );
     }
     println!("frame pairs of different timesteps by true distance (in rig sizes): pairs, median predicted / true distance, median predicted distance (in rig sizes)");
     let range = |bin: usize| {

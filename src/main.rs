@@ -809,11 +809,11 @@ fn run(cli: Cli) -> Result<()> {
                 match run.photometric_stretch_median {
                     Some(median) => println!(
                         "trajectory length from the images{through} in {} window(s): median stretch {median:.2} (the model's ego gain is {:.2})",
-                        run.photometric_windows, run.ego_gain.calibrated
+                        run.photometric_windows, run.ego_gain.calibrated_for(run.cameras.len())
                     ),
                     None => println!(
                         "trajectory length: no calibrated window was settled by its images; the model's ego gain {:.2} was used",
-                        run.ego_gain.calibrated
+                        run.ego_gain.calibrated_for(run.cameras.len())
                     ),
                 }
                 if let Some(median) = run.ground_depth_scale_median {

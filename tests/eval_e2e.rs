@@ -107,6 +107,37 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
 }
 
 #[test]
+fn eval_from_the_road_skips_the_discovered_row_and_scores_the_rest() {
+    // A discovered rig has no road frame, so `process` refuses --ego-length ground with
+    // it; eval leaves that row out, with a note, instead of failing the whole run.
+    let dir = tempfile::tempdir().unwrap();
+    let log = held_out(dir.path(), RigPreset::Five, TrajectoryKind::Curve);
+    let mut options = EvalOptions::new(vec![log], PredictorChoice::GroundTruth);
+    options.ego_length = rig3r::pipeline::EgoLength::Ground;
+    let report = evaluate(&options, |_| {}).unwrap();
+    let calib = report
+        .pose_row("all")
+        .and_then(|r| r.metrics)
+        .expect("Calib row");
+    assert!(calib.maa30 > 99.9, "{calib:?}");
+    assert!(
+        report
+            .pose_row("discovered")
+            .and_then(|r| r.metrics)
+            .is_none(),
+        "{report}"
+    );
+    assert!(
+        report
+            .notes
+            .iter()
+            .any(|n| n.contains("discovered: skipped") && n.contains("--ego-length ground")),
+        "{:?}",
+        report.notes
+    );
+}
+
+#[test]
 fn process_without_metadata_writes_the_discovered_rig() {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("3cam.mcap");

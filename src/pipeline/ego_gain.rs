@@ -9,6 +9,9 @@
 //!   (`rigid::fuse_rig_timesteps`), whose metres come from the rig raymap's
 //!   baselines: rig-raymap centres over the distances between frames of
 //!   different timesteps, both against their targets;
+//! - `calibrated_by_cameras`: the same per number of cameras in the window,
+//!   where measured (the shrink differs by rig: 1.86 with 5 cameras, 3.32
+//!   with 7 for `models/default`); other counts take `calibrated`;
 //! - `estimated`: windows placed from a rig estimated by channel
 //!   (`estimated_rig`), whose mounting comes from the pose raymap: the
 //!   distances between frames of one timestep over those of different
@@ -16,6 +19,7 @@
 //!
 //! Without the file both are 1 (the model's trajectory as it is).
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use serde::{Deserialize, Serialize};
@@ -31,6 +35,9 @@ const MAX_GAIN: f64 = 10.0;
 pub struct EgoGain {
     #[serde(default = "unit")]
     pub calibrated: f64,
+    /// `calibrated` per number of cameras in a window (JSON keys "3", "5", ...).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub calibrated_by_cameras: BTreeMap<usize, f64>,
     #[serde(default = "unit")]
     pub estimated: f64,
     /// How the gains were measured (free text, for the record).
@@ -46,6 +53,7 @@ impl Default for EgoGain {
     fn default() -> Self {
         EgoGain {
             calibrated: 1.0,
+            calibrated_by_cameras: BTreeMap::new(),
             estimated: 1.0,
             measured: None,
         }
@@ -68,12 +76,27 @@ impl EgoGain {
         Ok(gain)
     }
 
+    /// The calibrated gain of a window with this many cameras.
+    pub fn calibrated_for(&self, cameras: usize) -> f64 {
+        self.calibrated_by_cameras
+            .get(&cameras)
+            .copied()
+            .unwrap_or(self.calibrated)
+    }
+
     /// Each gain is finite and in (0, 10].
     pub fn validate(&self) -> Result<(), String> {
+        let by_cameras = self
+            .calibrated_by_cameras
+            .iter()
+            .map(|(cameras, gain)| (format!("calibrated_by_cameras {cameras}"), *gain));
         for (name, gain) in [
-            ("calibrated", self.calibrated),
-            ("estimated", self.estimated),
-        ] {
+            ("calibrated".to_string(), self.calibrated),
+            ("estimated".to_string(), self.estimated),
+        ]
+        .into_iter()
+        .chain(by_cameras)
+        {
             if !(gain.is_finite() && gain > 0.0 && gain <= MAX_GAIN) {
                 return Err(format!("{name} gain {gain} is not in (0, {MAX_GAIN}]"));
             }
@@ -97,7 +120,24 @@ mod tests {
         std::fs::write(&path, r#"{"calibrated": 1.8}"#).unwrap();
         let gain = EgoGain::for_model_dir(dir.path()).unwrap();
         assert_eq!((gain.calibrated, gain.estimated), (1.8, 1.0));
+        assert_eq!(gain.calibrated_for(5), 1.8);
+        std::fs::write(
+            &path,
+            r#"{"calibrated": 1.8, "calibrated_by_cameras": {"5": 1.5, "7": 3.0}}"#,
+        )
+        .unwrap();
+        let gain = EgoGain::for_model_dir(dir.path()).unwrap();
+        assert_eq!(
+            (
+                gain.calibrated_for(5),
+                gain.calibrated_for(7),
+                gain.calibrated_for(3)
+            ),
+            (1.5, 3.0, 1.8)
+        );
         for bad in [
+            r#"{"calibrated_by_cameras": {"5": 0}}"#,
+            r#"{"calibrated_by_cameras": {"five": 2}}"#,
             r#"{"calibrated": 0}"#,
             r#"{"estimated": 50}"#,
             r#"{"gain": 2}"#,

@@ -16,7 +16,7 @@ pub mod self_calibration;
 #[cfg(test)]
 mod test_util;
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -820,8 +820,12 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             report.estimated_rig_frames.to_string(),
         ),
         (
+            // The gain of a window with every camera of the log.
             "ego_gain_calibrated".to_string(),
-            report.ego_gain.calibrated.to_string(),
+            report
+                .ego_gain
+                .calibrated_for(report.cameras.len())
+                .to_string(),
         ),
         (
             "ego_gain_estimated".to_string(),
@@ -907,10 +911,12 @@ impl RunState {
         let clock = Instant::now();
         let mut cameras = decode_window(window, &predictions, rig)?;
         if self.rigid_rig != RigidRig::Off {
+            // The model shrinks the ego motion by how many cameras the window has.
+            let window_cameras: BTreeSet<usize> = window.frames.iter().map(|f| f.camera).collect();
             let fused = rigid::fuse_rig_timesteps(
                 &mut cameras,
                 window,
-                self.ego_gain.calibrated,
+                self.ego_gain.calibrated_for(window_cameras.len()),
                 match self.ego_length {
                     EgoLength::Gain => None,
                     EgoLength::Images => predictor.predicts_depth().then_some(PhotoDepth::Model),
