@@ -3,7 +3,9 @@
 //! every metadata field kept, or with none (`none`), how far apart it puts
 //! the frames of different timesteps and of one timestep against the
 //! targets, and the ego gains that divide its shrink of the ego motion out
-//! (the model cards' ego-motion diagnosis, and their `ego_gain.json`), and
+//! (the model cards' ego-motion diagnosis, and their `ego_gain.json`; the
+//! calibrated gain also per number of cameras in a sample, for
+//! `calibrated_by_cameras`), and
 //! how the predicted ego motion follows the true one (frame pairs of
 //! different timesteps binned by their true distance over the rig's size).
 //!
