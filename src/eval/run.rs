@@ -915,9 +915,6 @@ fn evaluate_loaded(
                 report.windows,
                 report.times.total_s
             ));
-            if label == "none" {
-                first_pass = Some(report.clone());
-            }
             let mut scores = sink.scores;
             for note in scores.notes.drain(..) {
                 notes.push(format!("{} metadata {label}: {note}", path.display()));
@@ -955,6 +952,10 @@ fn evaluate_loaded(
                 entry.1 += 1;
                 entry.2 += report.times.total_s;
                 entry.3 += report.windows;
+            }
+            // Kept for the "discovered" setting, which runs on pose logs only.
+            if label == "none" && role.pose {
+                first_pass = Some(report);
             }
         }
     }
