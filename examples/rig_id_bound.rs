@@ -7,6 +7,8 @@
 //!   window's true number of cameras (a bound no unsupervised cut can beat
 //!   with this distance);
 //! - `oracle k, rotation only`: as above with the centre and focal terms off;
+//! - `cut only`: the model's clustering without its size refinement
+//!   (`size_merge_threshold` 0), the average-linkage cut alone;
 //! - `xS`: the model's clustering with its merge threshold times S (every
 //!   tolerance scaled alike), for each S of `--scales` (default 2,3): a
 //!   setting that could ship with a model whose frames of one camera spread
@@ -24,8 +26,8 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use rig3r::discovery::{
-    cluster, cluster_distances, distance_matrix, observation, rig_scale, Clustering,
-    DiscoveryConfig, RigObservation,
+    cluster, cluster_distances, cluster_window, distance_matrix, observation, refine_by_size,
+    rig_scale, Clustering, DiscoveryConfig, RigObservation,
 };
 use rig3r::eval::metrics::rig_id_accuracy;
 use rig3r::model::Rig3r;
@@ -109,7 +111,8 @@ impl Bound {
         let mut runs = 1.0;
         let n = window.frames.len();
         let Some(predictor) = self.predictor.as_mut() else {
-            return Ok(cluster_distances(observations, sum, scale, &self.config));
+            let cut = cluster_distances(observations, sum.clone(), scale, &self.config);
+            return Ok(refine_by_size(observations, &sum, cut, &self.config));
         };
         for pass in 1..self.passes {
             let mut permuted = window.clone();
@@ -186,7 +189,8 @@ impl Bound {
                 *value /= runs;
             }
         }
-        Ok(cluster_distances(observations, sum, scale, &self.config))
+        let cut = cluster_distances(observations, sum.clone(), scale, &self.config);
+        Ok(refine_by_size(observations, &sum, cut, &self.config))
     }
 }
 
@@ -217,8 +221,13 @@ impl WindowSink for Bound {
             focal_tolerance: 1e9,
             ..config.clone()
         };
+        let cut_only = DiscoveryConfig {
+            size_merge_threshold: 0.0,
+            ..config.clone()
+        };
         let mut clusterings = vec![
             discovery.clustering.clone(),
+            cluster(&observations, &cut_only),
             cut_at(&observations, k, &config),
             cut_at(&observations, k, &rotation_only),
         ];
@@ -230,7 +239,7 @@ impl WindowSink for Bound {
                 threshold: config.threshold * scale,
                 ..config.clone()
             };
-            clusterings.push(cluster(&observations, &wider));
+            clusterings.push(cluster_window(&observations, &wider));
         }
         let entry = self
             .by_cameras
@@ -326,6 +335,7 @@ fn main() -> anyhow::Result<()> {
     }
     let mut columns = vec![
         "model's".to_string(),
+        "cut only".into(),
         "oracle k".into(),
         "oracle k, rotation only".into(),
     ];

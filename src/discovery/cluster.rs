@@ -14,6 +14,11 @@
 //! linkage (UPGMA) while the closest pair is below `threshold`; a rig whose
 //! frames all agree (a monocular or unordered input, whose rig raymaps are
 //! all the identity) stays one cluster.
+//!
+//! A window of a synchronized rig holds the same number of frames of every
+//! camera. With `size_merge_threshold` set, [`refine_by_size`] uses that after
+//! the cut: the model splits off a frame or two of a camera more often than it
+//! mixes two cameras, and such a split is a cluster too small to be a camera.
 
 use std::path::Path;
 
@@ -66,6 +71,13 @@ pub struct DiscoveryConfig {
     /// window) and its frames go to the nearest camera found in more. 0 keeps
     /// every camera.
     pub min_window_share: f64,
+    /// Per window, for a synchronized rig: after the cut, clusters whose
+    /// sizes add up to at most the window's camera size (the cluster size
+    /// that holds the most frames) merge while their average linkage is below
+    /// this (tolerance units), and frames then move out of clusters larger
+    /// than that size into smaller ones ([`refine_by_size`]). 0 (the default)
+    /// switches it off: a rig whose cameras run at different rates.
+    pub size_merge_threshold: f64,
 }
 
 impl Default for DiscoveryConfig {
@@ -82,6 +94,7 @@ impl Default for DiscoveryConfig {
             // street 10 m deep; a stereo pair of 0.5 m still separates (distance 2).
             min_rig_scale: 0.05,
             min_window_share: 0.25,
+            size_merge_threshold: 0.0,
         }
     }
 }
@@ -147,6 +160,12 @@ impl DiscoveryConfig {
         ];
         if let Some((name, value)) = fields.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(format!("{name} must be a positive number, not {value}"));
+        }
+        if !(self.size_merge_threshold.is_finite() && self.size_merge_threshold >= 0.0) {
+            return Err(format!(
+                "size_merge_threshold must be 0 (off) or a positive number, not {}",
+                self.size_merge_threshold
+            ));
         }
         if !(0.0..=1.0).contains(&self.min_window_share) {
             return Err(format!(
@@ -237,6 +256,16 @@ pub fn distance(
 pub fn cluster(observations: &[RigObservation], config: &DiscoveryConfig) -> Clustering {
     let scale = rig_scale(observations, config.min_rig_scale);
     cluster_with_scale(observations, scale, config)
+}
+
+/// One window's clustering: the [`cluster`] cut, then [`refine_by_size`]
+/// (which leaves it as it is unless `config.size_merge_threshold` is set).
+/// For observations of single frames (weight 1).
+pub fn cluster_window(observations: &[RigObservation], config: &DiscoveryConfig) -> Clustering {
+    let scale = rig_scale(observations, config.min_rig_scale);
+    let distances = distance_matrix(observations, scale, config);
+    let cut = cluster_distances(observations, distances.clone(), scale, config);
+    refine_by_size(observations, &distances, cut, config)
 }
 
 /// [`cluster`] with a given rig scale (e.g. 1 for centres already divided by it).
@@ -330,11 +359,24 @@ pub fn cluster_distances(
             }
         }
     }
-    let mut groups: Vec<usize> = (0..count).filter(|&i| active[i]).collect();
+    labelled(observations, &root, scale, config)
+}
+
+/// The clustering that groups the observations by `group` (any ids; one
+/// per observation): each group's camera, canonically ordered.
+fn labelled(
+    observations: &[RigObservation],
+    group: &[usize],
+    scale: f64,
+    config: &DiscoveryConfig,
+) -> Clustering {
+    let count = observations.len();
+    let mut groups: Vec<usize> = group.to_vec();
     groups.sort_unstable();
+    groups.dedup();
     let members = |g: usize| -> Vec<&RigObservation> {
         (0..count)
-            .filter(|&i| root[i] == g)
+            .filter(|&i| group[i] == g)
             .map(|i| &observations[i])
             .collect()
     };
@@ -366,9 +408,9 @@ pub fn cluster_distances(
     }
     let labels = (0..count)
         .map(|i| {
-            // Every root is one of the groups.
-            let group = groups.binary_search(&root[i]).unwrap_or(0);
-            new_label[group]
+            // Every group id is in `groups`.
+            let index = groups.binary_search(&group[i]).unwrap_or(0);
+            new_label[index]
         })
         .collect();
     let cameras = order.iter().map(|&k| cameras[k].clone()).collect();
@@ -377,6 +419,114 @@ pub fn cluster_distances(
         cameras,
         rig_scale: scale,
     }
+}
+
+/// Size-aware refinement of a window's cut (`size_merge_threshold` in
+/// [`DiscoveryConfig`]; returns `clustering` as it is when that is 0 or the
+/// cut has one cluster). The window's camera size T is the cluster size that
+/// holds the most frames (ties: the larger). Then:
+/// 1. clusters whose sizes add up to at most T merge, closest average
+///    linkage of `d` first, while it is below the threshold: one camera's
+///    split-off frames come back together;
+/// 2. while a cluster holds more than T frames and another fewer, the frame
+///    whose move costs least (its mean distance to the smaller cluster's
+///    members minus that to its own cluster's others) moves.
+///
+/// `d` are the pairwise distances the cut was made on.
+pub fn refine_by_size(
+    observations: &[RigObservation],
+    d: &[Vec<f64>],
+    clustering: Clustering,
+    config: &DiscoveryConfig,
+) -> Clustering {
+    let count = observations.len();
+    if config.size_merge_threshold <= 0.0
+        || clustering.cameras.len() < 2
+        || clustering.labels.len() != count
+        || d.len() != count
+        || d.iter().any(|row| row.len() != count)
+    {
+        return clustering;
+    }
+    let mut members: Vec<Vec<usize>> = vec![Vec::new(); clustering.cameras.len()];
+    for (i, &label) in clustering.labels.iter().enumerate() {
+        if let Some(m) = members.get_mut(label) {
+            m.push(i);
+        }
+    }
+    let mut frames_of_size: std::collections::BTreeMap<usize, usize> = Default::default();
+    for m in &members {
+        *frames_of_size.entry(m.len()).or_default() += m.len();
+    }
+    let Some(target) = frames_of_size
+        .iter()
+        .max_by(|a, b| a.1.cmp(b.1).then(a.0.cmp(b.0)))
+        .map(|(size, _)| *size)
+    else {
+        return clustering;
+    };
+    // 1. Merges within the camera size.
+    loop {
+        let mut best: Option<(f64, usize, usize)> = None;
+        for a in 0..members.len() {
+            for b in a + 1..members.len() {
+                let (ma, mb) = (&members[a], &members[b]);
+                if ma.is_empty() || mb.is_empty() || ma.len() + mb.len() > target {
+                    continue;
+                }
+                let sum: f64 = ma
+                    .iter()
+                    .flat_map(|&i| mb.iter().map(move |&j| d[i][j]))
+                    .sum();
+                let link = sum / (ma.len() * mb.len()) as f64;
+                if link < config.size_merge_threshold && best.is_none_or(|(l, _, _)| link < l) {
+                    best = Some((link, a, b));
+                }
+            }
+        }
+        let Some((_, a, b)) = best else { break };
+        let moved = std::mem::take(&mut members[b]);
+        members[a].extend(moved);
+    }
+    members.retain(|m| !m.is_empty());
+    let mut group = vec![0usize; count];
+    for (g, m) in members.iter().enumerate() {
+        for &i in m {
+            group[i] = g;
+        }
+    }
+    // 2. Moves out of oversized clusters; each move shrinks the excess, so at
+    // most `count` of them.
+    let mut sizes: Vec<usize> = members.iter().map(Vec::len).collect();
+    for _ in 0..count {
+        let mean_to = |i: usize, g: usize| -> f64 {
+            let (mut sum, mut n) = (0.0, 0usize);
+            for j in (0..count).filter(|&j| j != i && group[j] == g) {
+                sum += d[i][j];
+                n += 1;
+            }
+            if n == 0 {
+                0.0
+            } else {
+                sum / n as f64
+            }
+        };
+        let mut best: Option<(f64, usize, usize)> = None;
+        for i in (0..count).filter(|&i| sizes[group[i]] > target) {
+            let own = mean_to(i, group[i]);
+            for g in (0..sizes.len()).filter(|&g| sizes[g] < target) {
+                let cost = mean_to(i, g) - own;
+                if cost.is_finite() && best.is_none_or(|(c, _, _)| cost < c) {
+                    best = Some((cost, i, g));
+                }
+            }
+        }
+        let Some((_, i, g)) = best else { break };
+        sizes[group[i]] -= 1;
+        sizes[g] += 1;
+        group[i] = g;
+    }
+    labelled(observations, &group, clustering.rig_scale, config)
 }
 
 /// How far a camera is from the rig origin (identity pose), in tolerance units.

@@ -4,7 +4,8 @@
 //!
 //! Two levels, so a long log costs memory and time linear in its windows:
 //! 1. per window, [`discover_window`] clusters the window's frames
-//!    ([`cluster::cluster`]); centres are divided by the window's rig scale so
+//!    ([`cluster_window`]: the cut, then [`refine_by_size`] when the model's
+//!    discovery config asks for it); centres are divided by the window's rig scale so
 //!    windows with different depth normalization compare;
 //! 2. [`RigDiscovery`] matches each window cluster to the run's clusters
 //!    (nearest within the threshold, else a new one) and, at the end, merges
@@ -22,9 +23,9 @@ use nalgebra::{Isometry3, Translation3};
 use serde::Serialize;
 
 pub use cluster::{
-    cluster, cluster_distances, cluster_with_scale, distance, distance_matrix, rig_scale,
-    ClusterCamera, Clustering, DiscoveryConfig, DiscoveryConfigError, RigObservation,
-    DISCOVERY_FILE,
+    cluster, cluster_distances, cluster_window, cluster_with_scale, distance, distance_matrix,
+    refine_by_size, rig_scale, ClusterCamera, Clustering, DiscoveryConfig, DiscoveryConfigError,
+    RigObservation, DISCOVERY_FILE,
 };
 
 use crate::pipeline::WindowCameras;
@@ -60,7 +61,8 @@ pub fn observation(
     Some(RigObservation::frame(rig_from_cam, focal_per_width))
 }
 
-/// Cluster one window's frames by their rig raymaps.
+/// Cluster one window's frames by their rig raymaps, then refine the cut by
+/// cluster size when `config.size_merge_threshold` asks for it.
 pub fn discover_window(cameras: &WindowCameras, config: &DiscoveryConfig) -> WindowDiscovery {
     let mut frames = Vec::new();
     let mut observations = Vec::new();
@@ -70,7 +72,7 @@ pub fn discover_window(cameras: &WindowCameras, config: &DiscoveryConfig) -> Win
             observations.push(o);
         }
     }
-    let mut clustering = cluster(&observations, config);
+    let mut clustering = cluster_window(&observations, config);
     // Back to the window's units.
     if let Some(scale) = cameras.metres_per_unit {
         for camera in &mut clustering.cameras {

@@ -468,6 +468,10 @@ fn model_dir_discovery_config_reads_defaults_overrides_and_refuses_bad_files() {
             r#"{"rotation_tolerance_deg": -10.0}"#,
             "rotation_tolerance_deg must be a positive number",
         ),
+        (
+            r#"{"size_merge_threshold": -1.0}"#,
+            "size_merge_threshold must be 0 (off) or a positive number",
+        ),
     ] {
         std::fs::write(dir.path().join(DISCOVERY_FILE), text).expect("write");
         match DiscoveryConfig::for_model_dir(dir.path()) {
@@ -479,4 +483,92 @@ fn model_dir_discovery_config_reads_defaults_overrides_and_refuses_bad_files() {
             other => panic!("{text}: expected an invalid-config error, got {other:?}"),
         }
     }
+}
+
+/// Six cameras at the rig origin, 60 degrees of yaw apart, four frames each
+/// (a little yaw jitter); frame `index` of camera `camera` at yaw `yaw_deg`
+/// instead. The centre term is nil (all at the origin), so only rotations count.
+fn six_yaws_with(moved: &[(usize, usize, f64)]) -> (Vec<RigObservation>, Vec<usize>) {
+    let mut observations = Vec::new();
+    let mut truth = Vec::new();
+    for index in 0..4 {
+        for camera in 0..6 {
+            let mut yaw = 60.0 * camera as f64 + 0.4 * (index as f64 - 1.5);
+            if let Some((_, _, moved_yaw)) =
+                moved.iter().find(|(c, i, _)| *c == camera && *i == index)
+            {
+                yaw = *moved_yaw;
+            }
+            let rotation = UnitQuaternion::from_axis_angle(&Vector3::y_axis(), yaw.to_radians());
+            observations.push(RigObservation::frame(
+                Isometry3::from_parts(Translation3::identity(), rotation),
+                None,
+            ));
+            truth.push(camera);
+        }
+    }
+    (observations, truth)
+}
+
+#[test]
+fn size_refinement_joins_a_split_off_frame_and_moves_a_stray_one() {
+    use super::cluster::cluster_window;
+    // Camera 4's frame 0 is 15 degrees off its camera: the cut (threshold 1 =
+    // 10 degrees) leaves it alone. Camera 2's frame 1 sits 5 degrees from
+    // camera 3: the cut puts it in camera 3's cluster.
+    let (observations, truth) = six_yaws_with(&[(4, 0, 255.0), (2, 1, 175.0)]);
+    let cut_only = DiscoveryConfig::default();
+    let cut = cluster_window(&observations, &cut_only);
+    assert_eq!(cut.cameras.len(), 7);
+    let cut_accuracy = rig_id_accuracy(&cut.labels, &truth).unwrap();
+    assert!(cut_accuracy < 95.0, "{cut_accuracy}");
+    // Refined: the split-off frame joins its camera (4 frames together, the
+    // window's camera size); the stray one moves out of the five-frame cluster.
+    let refined = DiscoveryConfig {
+        size_merge_threshold: 3.0,
+        ..DiscoveryConfig::default()
+    };
+    let clustering = cluster_window(&observations, &refined);
+    assert_eq!(clustering.cameras.len(), 6);
+    assert_eq!(rig_id_accuracy(&clustering.labels, &truth).unwrap(), 100.0);
+    assert!(clustering.cameras.iter().all(|c| c.frames == 4.0));
+    // Below the split-off frame's 1.5 units it stays apart; the stray one still moves.
+    let tight = DiscoveryConfig {
+        size_merge_threshold: 1.2,
+        ..DiscoveryConfig::default()
+    };
+    let clustering = cluster_window(&observations, &tight);
+    assert_eq!(clustering.cameras.len(), 7);
+    let sizes: Vec<f64> = clustering.cameras.iter().map(|c| c.frames).collect();
+    assert_eq!(sizes.iter().filter(|&&s| s == 4.0).count(), 5, "{sizes:?}");
+}
+
+#[test]
+fn size_refinement_keeps_two_cameras_apart_and_a_single_camera_whole() {
+    use super::cluster::cluster_window;
+    let refined = DiscoveryConfig {
+        size_merge_threshold: 3.0,
+        ..DiscoveryConfig::default()
+    };
+    // Cameras 4 and 5 at half rate, two frames each: together they would
+    // fit the camera size of 4, but they are 60 degrees apart, past the threshold.
+    let (all, all_truth) = six_yaws_with(&[]);
+    let (observations, truth): (Vec<RigObservation>, Vec<usize>) = all
+        .into_iter()
+        .zip(all_truth)
+        .enumerate()
+        .filter(|(i, (_, camera))| *camera < 4 || i / 6 < 2)
+        .map(|(_, pair)| pair)
+        .unzip();
+    assert_eq!(observations.len(), 20);
+    let clustering = cluster_window(&observations, &refined);
+    assert_eq!(clustering.cameras.len(), 6);
+    assert_eq!(rig_id_accuracy(&clustering.labels, &truth).unwrap(), 100.0);
+    // A monocular window (every frame at the identity) stays one cluster.
+    let mono: Vec<RigObservation> = (0..12)
+        .map(|_| RigObservation::frame(Isometry3::identity(), None))
+        .collect();
+    assert_eq!(cluster_window(&mono, &refined).cameras.len(), 1);
+    // Empty input gives no clusters.
+    assert!(cluster_window(&[], &refined).cameras.is_empty());
 }

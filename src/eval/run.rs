@@ -1155,9 +1155,17 @@ impl fmt::Display for EvalReport {
             "Rig discovery (Fig. 5a): metadata none, per window; run: the whole log's discovered rig"
         )?;
         let c = &self.discovery_config;
+        let by_size = if c.size_merge_threshold > 0.0 {
+            format!(
+                ", then by cluster size (merge below {})",
+                c.size_merge_threshold
+            )
+        } else {
+            String::new()
+        };
         writeln!(
             f,
-            "clustering: merge below {} x (rotation {} deg, centre {} of the rig scale, focal {}%); run: cameras in under {}% of the windows join the nearest",
+            "clustering: merge below {} x (rotation {} deg, centre {} of the rig scale, focal {}%){by_size}; run: cameras in under {}% of the windows join the nearest",
             c.threshold,
             c.rotation_tolerance_deg,
             c.centre_tolerance,
