@@ -76,7 +76,8 @@ pub struct DiscoveryConfig {
     /// that holds the most frames) merge while their average linkage is below
     /// this (tolerance units), and frames then move out of clusters larger
     /// than that size into smaller ones ([`refine_by_size`]). 0 (the default)
-    /// switches it off: a rig whose cameras run at different rates.
+    /// switches it off; a window whose channels do not give it as many frames
+    /// each keeps the cut alone (`discover_window`).
     pub size_merge_threshold: f64,
 }
 

@@ -62,7 +62,8 @@ pub fn observation(
 }
 
 /// Cluster one window's frames by their rig raymaps, then refine the cut by
-/// cluster size when `config.size_merge_threshold` asks for it.
+/// cluster size when `config.size_merge_threshold` asks for it and the
+/// window is synchronized ([`same_frames_per_channel`]).
 pub fn discover_window(cameras: &WindowCameras, config: &DiscoveryConfig) -> WindowDiscovery {
     let mut frames = Vec::new();
     let mut observations = Vec::new();
@@ -72,7 +73,16 @@ pub fn discover_window(cameras: &WindowCameras, config: &DiscoveryConfig) -> Win
             observations.push(o);
         }
     }
-    let mut clustering = cluster_window(&observations, config);
+    let channels: Vec<usize> = frames.iter().map(|&f| cameras.frames[f].camera).collect();
+    let mut clustering = if same_frames_per_channel(&channels) {
+        cluster_window(&observations, config)
+    } else {
+        let cut_only = DiscoveryConfig {
+            size_merge_threshold: 0.0,
+            ..config.clone()
+        };
+        cluster_window(&observations, &cut_only)
+    };
     // Back to the window's units.
     if let Some(scale) = cameras.metres_per_unit {
         for camera in &mut clustering.cameras {
@@ -86,6 +96,20 @@ pub fn discover_window(cameras: &WindowCameras, config: &DiscoveryConfig) -> Win
         clustering,
         metres_per_unit: cameras.metres_per_unit,
     }
+}
+
+/// Whether every channel gives the window as many frames: the assumption of
+/// the size refinement ([`refine_by_size`]). A channel at another rate, or a
+/// frame lost, turns the refinement off for that window; which frame came
+/// from which channel is never given to the clustering.
+pub fn same_frames_per_channel(channels: &[usize]) -> bool {
+    let mut counts: std::collections::BTreeMap<usize, usize> = Default::default();
+    for &c in channels {
+        *counts.entry(c).or_default() += 1;
+    }
+    let mut sizes = counts.values();
+    let first = sizes.next();
+    sizes.all(|s| Some(s) == first)
 }
 
 /// A discovered camera of the run.

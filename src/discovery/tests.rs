@@ -572,3 +572,37 @@ fn size_refinement_keeps_two_cameras_apart_and_a_single_camera_whole() {
     // Empty input gives no clusters.
     assert!(cluster_window(&[], &refined).cameras.is_empty());
 }
+
+#[test]
+fn size_refinement_applies_only_to_windows_with_as_many_frames_per_channel() {
+    use super::{discover_window, same_frames_per_channel};
+    assert!(same_frames_per_channel(&[0, 1, 2, 0, 1, 2]));
+    assert!(same_frames_per_channel(&[3, 3]));
+    assert!(same_frames_per_channel(&[]));
+    assert!(!same_frames_per_channel(&[0, 1, 0]));
+    let refined = DiscoveryConfig {
+        size_merge_threshold: 3.0,
+        ..DiscoveryConfig::default()
+    };
+    // The window of the split-off frame test, as decoded frames of six channels.
+    let (observations, truth) = six_yaws_with(&[(4, 0, 255.0), (2, 1, 175.0)]);
+    let frames: Vec<crate::pipeline::DecodedFrame> = observations
+        .iter()
+        .zip(&truth)
+        .enumerate()
+        .map(|(i, (o, &camera))| decoded(camera, i / 6, Some(o.rig_from_cam), 0.8))
+        .collect();
+    let window = crate::pipeline::WindowCameras::unscaled(0, frames.clone());
+    assert_eq!(
+        discover_window(&window, &refined).clustering.cameras.len(),
+        6
+    );
+    // Channel 0 with a fifth frame (another rate): the cut alone.
+    let mut uneven = frames;
+    uneven.push(decoded(0, 4, Some(observations[0].rig_from_cam), 0.8));
+    let window = crate::pipeline::WindowCameras::unscaled(0, uneven);
+    assert_eq!(
+        discover_window(&window, &refined).clustering.cameras.len(),
+        7
+    );
+}
