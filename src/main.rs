@@ -168,8 +168,8 @@ enum Command {
         )]
         road_z: f64,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
-        /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
-        /// discovery.json or the defaults.
+        /// focal_tolerance, threshold, min_rig_scale, min_window_share, size_merge_threshold), instead
+        /// of the model directory's discovery.json or the defaults.
         #[arg(long, value_name = "FILE")]
         discovery: Option<PathBuf>,
         /// Also write the run report as JSON here.
@@ -204,8 +204,8 @@ enum Command {
         #[arg(long, default_value_t = rig3r::eval::run::EVAL_CONFIDENCE_THRESHOLD)]
         confidence: f32,
         /// Rig discovery's clustering as JSON (any of rotation_tolerance_deg, centre_tolerance,
-        /// focal_tolerance, threshold, min_rig_scale, min_window_share), instead of the model directory's
-        /// discovery.json or the defaults.
+        /// focal_tolerance, threshold, min_rig_scale, min_window_share, size_merge_threshold), instead
+        /// of the model directory's discovery.json or the defaults.
         #[arg(long, value_name = "FILE")]
         discovery: Option<PathBuf>,
         /// How long each calibrated window's fused rig trajectory is made (its direction is the
@@ -674,21 +674,25 @@ fn run(cli: Cli) -> Result<()> {
                 None
             };
             let bar = rig3r::util::progress::bar(0, "windows");
-            let mut discovering = false;
+            let mut shown: Option<rig3r::pipeline::Pass> = None;
             let mut progress = |pass: rig3r::pipeline::Pass, done: usize, total: usize| {
-                let first = pass == rig3r::pipeline::Pass::Discovery;
-                if first != discovering {
-                    discovering = first;
-                    bar.set_message(if first {
-                        "(pass 1: discovering the rig)"
-                    } else {
-                        "(pass 2)"
-                    });
+                use rig3r::pipeline::Pass;
+                let what = match pass {
+                    Pass::Discovery => " (pass 1: discovering the rig)",
+                    // A log with calibration runs only this pass, unlabelled.
+                    Pass::Calibrated if shown.is_none() => "",
+                    Pass::Calibrated => " (pass 2)",
+                    Pass::DiscoveryAgain => {
+                        " (no calibration from pass 1: pass 1 again, for the recording)"
+                    }
+                };
+                if shown != Some(pass) && !what.is_empty() {
+                    shown = Some(pass);
+                    bar.set_message(what.trim_start());
                 }
                 bar.set_length(total as u64);
                 bar.set_position(done as u64);
                 if bar.is_hidden() && (done.is_multiple_of(10) || done == total) {
-                    let what = if first { " (discovering the rig)" } else { "" };
                     tracing::info!("process: {done}/{total} windows{what}");
                 }
             };

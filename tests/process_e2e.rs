@@ -483,6 +483,7 @@ fn self_calibration_without_a_mounting_keeps_the_first_pass_and_gives_it_to_the_
         let (mut sink, mut no_sink) = (CountingSink::default(), ());
         let given: &mut dyn rig3r::pipeline::WindowSink =
             if with_sink { &mut sink } else { &mut no_sink };
+        let mut passes = Vec::new();
         let report = process_self_calibrated(
             scanned,
             &output,
@@ -490,10 +491,22 @@ fn self_calibration_without_a_mounting_keeps_the_first_pass_and_gives_it_to_the_
             &options,
             &mut predictor,
             &options,
-            |_, _, _| {},
+            |pass, _, _| {
+                if passes.last() != Some(&pass) {
+                    passes.push(pass);
+                }
+            },
             given,
         )
         .unwrap();
+        // Progress says which pass runs: the first again only for a sink that keeps windows.
+        use rig3r::pipeline::Pass;
+        let expected = if with_sink {
+            vec![Pass::Discovery, Pass::DiscoveryAgain]
+        } else {
+            vec![Pass::Discovery]
+        };
+        assert_eq!(passes, expected);
         assert_eq!(report.metadata, "none");
         assert!(
             report.warnings.iter().any(|w| w

@@ -327,6 +327,9 @@ pub enum Pass {
     Discovery,
     /// The model given the discovered rig; this pass writes the output.
     Calibrated,
+    /// No calibration could be made of the first pass: it runs again, into
+    /// the output, for a sink that keeps windows (it saw none of the first).
+    DiscoveryAgain,
 }
 
 /// Two passes for a log without a rig calibration. The first runs
@@ -392,7 +395,7 @@ pub fn process_self_calibrated(
                     output,
                     discoverer,
                     &first_options,
-                    |done, total| on_window(Pass::Discovery, done, total),
+                    |done, total| on_window(Pass::DiscoveryAgain, done, total),
                     sink,
                 )?
             } else {
