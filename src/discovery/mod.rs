@@ -77,11 +77,7 @@ pub fn discover_window(cameras: &WindowCameras, config: &DiscoveryConfig) -> Win
     let mut clustering = if same_frames_per_channel(&channels) {
         cluster_window(&observations, config)
     } else {
-        let cut_only = DiscoveryConfig {
-            size_merge_threshold: 0.0,
-            ..config.clone()
-        };
-        cluster_window(&observations, &cut_only)
+        cluster(&observations, config)
     };
     // Back to the window's units.
     if let Some(scale) = cameras.metres_per_unit {
