@@ -51,6 +51,25 @@ impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
     }
 }
 
+/// Whether metadata-free windows' poses are refined by their images.
+#[derive(Clone, Copy, ValueEnum)]
+enum PoseRefinementArg {
+    /// The model's poses as they are
+    Off,
+    /// Each frame's centre moved to where its image agrees best with the window's other frames
+    /// through the model's depth (windows the model saw without metadata only; rotations stay)
+    Images,
+}
+
+impl From<PoseRefinementArg> for rig3r::pipeline::PoseRefinement {
+    fn from(arg: PoseRefinementArg) -> Self {
+        match arg {
+            PoseRefinementArg::Off => rig3r::pipeline::PoseRefinement::Off,
+            PoseRefinementArg::Images => rig3r::pipeline::PoseRefinement::Images,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Show a log's channels, cameras, calibration, extrinsics, skew and ground truth.
@@ -158,6 +177,10 @@ enum Command {
         /// model's).
         #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
+        /// Whether the poses of windows the model saw without metadata (`--metadata none`, a
+        /// first discovery pass) are refined by their images.
+        #[arg(long, value_enum, default_value = "images")]
+        pose_refinement: PoseRefinementArg,
         /// With --ego-length ground: height of the road in the log's base frame, metres (0: the
         /// base frame is on the road, as base_footprint; -0.3 for a base_link 0.3 m up)
         #[arg(
@@ -212,6 +235,10 @@ enum Command {
         /// model's).
         #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
+        /// Whether the poses of windows the model saw without metadata (`--metadata none`, a
+        /// first discovery pass) are refined by their images.
+        #[arg(long, value_enum, default_value = "images")]
+        pose_refinement: PoseRefinementArg,
         /// Print JSON for machines.
         #[arg(long)]
         json: bool,
@@ -532,6 +559,7 @@ fn run(cli: Cli) -> Result<()> {
             confidence,
             no_rigid_rig,
             ego_length,
+            pose_refinement,
             road_z,
             discovery,
             report,
@@ -617,6 +645,7 @@ fn run(cli: Cli) -> Result<()> {
                     rig3r::pipeline::RigidRig::Estimated
                 },
                 ego_length: ego_length.into(),
+                pose_refinement: pose_refinement.into(),
                 road_z_m: road_z,
                 ..Default::default()
             };
@@ -827,6 +856,12 @@ fn run(cli: Cli) -> Result<()> {
                     );
                 }
             }
+            if run.refined_windows > 0 {
+                println!(
+                    "poses of {} metadata-free window(s) refined by their images: {} frame(s) moved",
+                    run.refined_windows, run.refined_frames
+                );
+            }
             print_calibration_audit(&run.rig_calibration);
             for (stage, seconds, share) in run.times.shares() {
                 println!("  {stage:<11} {seconds:>8.3} s {:>5.1}%", share * 100.0);
@@ -846,6 +881,7 @@ fn run(cli: Cli) -> Result<()> {
             confidence,
             discovery,
             ego_length,
+            pose_refinement,
             json,
         } => {
             use rig3r::eval::run::PredictorChoice;
@@ -858,13 +894,18 @@ fn run(cli: Cli) -> Result<()> {
                 (Some(dir), _, _) => PredictorChoice::ModelDir(dir),
                 (None, _, _) => PredictorChoice::DefaultModel,
             };
+            let logs = logs
+                .into_iter()
+                .map(|log| (log, rig3r::eval::run::LogRole::EVERY))
+                .collect();
+            let mut options = rig3r::eval::run::EvalOptions::new(logs, predictor);
+            options.confidence_threshold = confidence;
+            options.discovery = discovery;
+            options.ego_length = ego_length.into();
+            options.pose_refinement = pose_refinement.into();
             Ok(rig3r::eval::run::run_cli(
-                &logs,
+                options,
                 held_out.as_deref(),
-                predictor,
-                confidence,
-                discovery,
-                ego_length.into(),
                 json,
             )?)
         }

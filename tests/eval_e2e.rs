@@ -38,6 +38,8 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
 
     for metadata in [
         "none",
+        // The double predicts no depth: nothing to refine by, the poses stay exact.
+        "none-images",
         "none-rigid",
         "discovered",
         "all",
@@ -313,13 +315,7 @@ fn eval_without_ground_truth_is_a_clear_error() {
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
     let options = EvalOptions::new(
-        vec![(
-            input.clone(),
-            LogRole {
-                pose: true,
-                discovery: true,
-            },
-        )],
+        vec![(input.clone(), LogRole::EVERY)],
         PredictorChoice::GroundTruth,
     );
     let error = evaluate(&options, |_| {}).unwrap_err().to_string();

@@ -37,7 +37,7 @@ fn check_card(model: &Path) {
     let log = held_out_log(dir.path(), card["log"].as_str().unwrap_or_default());
     let options = EvalOptions::new(vec![log], PredictorChoice::ModelDir(model.to_path_buf()));
     let report = evaluate(&options, |_| {}).unwrap();
-    for key in ["none", "none-rigid", "all", "all-raw"] {
+    for key in ["none", "none-images", "none-rigid", "all", "all-raw"] {
         let measured = report
             .pose_row(key)
             .and_then(|r| r.metrics.as_ref())
@@ -265,6 +265,64 @@ fn ego_length_from_the_images_or_the_road_stretches_calibrated_windows_and_says_
     let (buried, _) = run(EgoLength::Ground, 5.0);
     assert_eq!(buried.photometric_windows, 0);
     assert_eq!(buried.ground_scaled_windows, 0);
+}
+
+/// `--metadata none` refines the metadata-free windows' poses by their
+/// images by default, says so in the report and the run record, and
+/// `--pose-refinement off` leaves the model's poses.
+#[test]
+fn metadata_free_windows_are_refined_by_their_images_unless_turned_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 2.0,
+        lidar_hz: 0.0,
+        ..Default::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let run = |extra: &[&str], name: &str| {
+        let report_path = dir.path().join(format!("{name}.json"));
+        let output_path = dir.path().join(format!("{name}.mcap"));
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+            .arg("process")
+            .arg(&input)
+            .arg("-o")
+            .arg(&output_path)
+            .args(extra)
+            .arg("--report")
+            .arg(&report_path)
+            .output()
+            .expect("run rig3r process");
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
+        let stdout = String::from_utf8_lossy(&output.stdout).to_string();
+        (report, mcap_metadata(&output_path, "rig3r.run"), stdout)
+    };
+    let (refined, refined_record, stdout) = run(&["--metadata", "none"], "refined");
+    let windows = refined["windows"].as_u64().unwrap();
+    assert!(windows > 0);
+    assert_eq!(refined["pose_refinement"], "images");
+    assert_eq!(refined["refined_windows"].as_u64(), Some(windows));
+    assert!(refined["refined_frames"].as_u64().unwrap() > 0, "{refined}");
+    assert_eq!(refined_record["pose_refinement"], "images");
+    assert_eq!(refined_record["refined_windows"], windows.to_string());
+    assert!(stdout.contains("refined by their images"), "{stdout}");
+    assert!(refined["times"]["refine_s"].as_f64().unwrap() > 0.0);
+
+    let (off, off_record, stdout) = run(&["--metadata", "none", "--pose-refinement", "off"], "off");
+    assert_eq!(off["pose_refinement"], "off");
+    assert_eq!(off["refined_windows"].as_u64(), Some(0));
+    assert_eq!(off_record["pose_refinement"], "off");
+    assert!(!stdout.contains("refined by their images"), "{stdout}");
+
+    // With calibration the model gets metadata: nothing is refined.
+    let (calibrated, _, _) = run(&[], "calibrated");
+    assert_eq!(calibrated["refined_windows"].as_u64(), Some(0));
 }
 
 #[test]

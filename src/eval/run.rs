@@ -42,7 +42,8 @@ use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
 use crate::model::{ModelConfig, Rig3r};
 use crate::pipeline::{
     process_with_sink, EgoLength, GroundTruthPredictor, LoadedModel, ModelPredictor, PipelineError,
-    ProcessOptions, RigidRig, SelfCalibration, WindowOutput, WindowPredictor, WindowSink,
+    PoseRefinement, ProcessOptions, RigidRig, SelfCalibration, WindowOutput, WindowPredictor,
+    WindowSink,
 };
 use crate::rig::{MetadataSelection, WindowConfig};
 use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
@@ -107,6 +108,14 @@ pub struct LogRole {
     pub discovery: bool,
 }
 
+impl LogRole {
+    /// Every table: a log given on the command line.
+    pub const EVERY: LogRole = LogRole {
+        pose: true,
+        discovery: true,
+    };
+}
+
 /// One held-out log: the synth configuration that makes it.
 #[derive(Debug, Clone)]
 pub struct HeldOutLog {
@@ -122,10 +131,7 @@ pub struct HeldOutLog {
 /// that a rig-ID percentage rests on more than one window; the earlier logs
 /// are unchanged.
 pub fn held_out_set() -> Vec<HeldOutLog> {
-    let both = LogRole {
-        pose: true,
-        discovery: true,
-    };
+    let both = LogRole::EVERY;
     let discovery = LogRole {
         pose: false,
         discovery: true,
@@ -209,6 +215,10 @@ pub struct EvalOptions {
     pub discovery: Option<DiscoveryConfig>,
     /// How calibrated windows' trajectory lengths are chosen (as `process --ego-length`).
     pub ego_length: EgoLength,
+    /// Refinement of metadata-free poses by the images in the rows that run
+    /// as `process` (as `process --pose-refinement`); "none" stays the
+    /// model's poses and "none-images" is always refined.
+    pub pose_refinement: PoseRefinement,
 }
 
 /// Default confidence threshold of the pointmap table: every predicted
@@ -226,6 +236,7 @@ impl EvalOptions {
             confidence_threshold: EVAL_CONFIDENCE_THRESHOLD,
             discovery: None,
             ego_length: EgoLength::default(),
+            pose_refinement: PoseRefinement::default(),
         }
     }
 }
@@ -293,6 +304,8 @@ pub struct EvalReport {
     pub point_confidence_threshold: f32,
     /// How calibrated windows' trajectory lengths were chosen.
     pub ego_length: EgoLength,
+    /// Refinement of metadata-free poses in the rows that run as `process`.
+    pub pose_refinement: PoseRefinement,
 }
 
 /// One run of the pipeline per held-out log: which metadata the model gets
@@ -302,6 +315,13 @@ struct Setting {
     method: &'static str,
     selection: MetadataSelection,
     rigid_rig: RigidRig,
+    /// Refinement by the images; None: the evaluation's (as `process`).
+    pose_refinement: Option<PoseRefinement>,
+}
+
+/// Settings whose points go into the pointmap table.
+fn scores_points(label: &str) -> bool {
+    matches!(label, "none" | "none-images" | "all")
 }
 
 /// The metadata settings of the tables. Every setting runs the pipeline as
@@ -310,7 +330,10 @@ struct Setting {
 /// paper's rows without the rig (Unstr and the ablation) keep the model's
 /// poses; "none-rigid" is what `process --metadata none` writes: Unstr placed
 /// from a rig estimated by channel and timestep, which the log tells the
-/// pipeline (not the model).
+/// pipeline (not the model). The paper's Unstr row is the model's poses as
+/// they are; "none-images" is them refined by the images
+/// (`PoseRefinement::Images`), which "none-rigid" also is unless the
+/// evaluation turns the refinement off.
 fn settings() -> Vec<Setting> {
     let only = |f: &str| {
         f.parse::<MetadataSelection>()
@@ -321,10 +344,23 @@ fn settings() -> Vec<Setting> {
         method,
         selection,
         rigid_rig,
+        pose_refinement: None,
     };
     use RigidRig::{Calibrated, Estimated, Off};
     vec![
-        setting("none", "Rig3R Unstr", MetadataSelection::NONE, Calibrated),
+        Setting {
+            pose_refinement: Some(PoseRefinement::Off),
+            ..setting("none", "Rig3R Unstr", MetadataSelection::NONE, Calibrated)
+        },
+        Setting {
+            pose_refinement: Some(PoseRefinement::Images),
+            ..setting(
+                "none-images",
+                "  Unstr, refined by the images",
+                MetadataSelection::NONE,
+                Calibrated,
+            )
+        },
         setting(
             "none-rigid",
             "  Unstr, rig estimated by channel",
@@ -816,6 +852,7 @@ fn evaluate_loaded(
             method,
             selection,
             rigid_rig,
+            pose_refinement,
         } in settings()
         {
             // Rig discovery is scored once per log (estimating the rig does not touch the
@@ -843,7 +880,7 @@ fn evaluate_loaded(
                 truth: &truth,
                 scores: RunScores::default(),
                 references: first_pose_run,
-                points: role.pose && (label == "none" || label == "all"),
+                points: role.pose && scores_points(label),
                 confidence_threshold: options.confidence_threshold,
             };
             let process_options = ProcessOptions {
@@ -853,6 +890,7 @@ fn evaluate_loaded(
                 rigid_rig,
                 ego_gain,
                 ego_length: options.ego_length,
+                pose_refinement: pose_refinement.unwrap_or(options.pose_refinement),
                 discovery: setting_discovery,
                 ..Default::default()
             };
@@ -974,7 +1012,7 @@ fn evaluate_loaded(
             windows: scores.pose.len(),
             logs: *logs,
         });
-        if label == "none" || label == "all" {
+        if scores_points(label) {
             points.push(PointRow {
                 method: method.to_string(),
                 metadata: label.to_string(),
@@ -1038,6 +1076,7 @@ fn evaluate_loaded(
         total_s: started.elapsed().as_secs_f64(),
         point_confidence_threshold: options.confidence_threshold,
         ego_length: options.ego_length,
+        pose_refinement: options.pose_refinement,
     })
 }
 
@@ -1211,35 +1250,29 @@ impl fmt::Display for EvalReport {
     }
 }
 
-/// The `rig3r eval` command: the logs given (each used for every table) plus the
-/// held-out set in `held_out` (synthesized when missing); prints the tables or JSON.
+/// The `rig3r eval` command: `options.logs` (each used for every table, see
+/// [`LogRole::EVERY`]) plus the held-out set in `held_out` (synthesized when
+/// missing); prints the tables or JSON.
 pub fn run_cli(
-    logs: &[PathBuf],
+    mut options: EvalOptions,
     held_out: Option<&Path>,
-    predictor: PredictorChoice,
-    confidence_threshold: f32,
-    discovery: Option<DiscoveryConfig>,
-    ego_length: EgoLength,
     json: bool,
 ) -> Result<(), EvalError> {
     crate::model::tune_allocator();
     // Loaded first: a model that cannot load fails before the held-out set is
     // synthesized and the logs are read.
-    let predictors = Predictors::load(&predictor)?;
-    let every = LogRole {
-        pose: true,
-        discovery: true,
-    };
-    let mut all: Vec<(PathBuf, LogRole)> = logs.iter().map(|p| (p.clone(), every)).collect();
+    let predictors = Predictors::load(&options.predictor)?;
     if let Some(dir) = held_out {
-        all.extend(ensure_held_out(dir, |line| tracing::info!("{line}"))?);
+        options
+            .logs
+            .extend(ensure_held_out(dir, |line| tracing::info!("{line}"))?);
     }
-    if all.is_empty() {
+    if options.logs.is_empty() {
         return Err(EvalError::Input(
             "no logs to evaluate: give LOG files or --held-out DIR".into(),
         ));
     }
-    for (path, _) in &all {
+    for (path, _) in &options.logs {
         if !path.exists() {
             return Err(EvalError::Input(format!(
                 "{}: no such file",
@@ -1247,10 +1280,6 @@ pub fn run_cli(
             )));
         }
     }
-    let mut options = EvalOptions::new(all, predictor);
-    options.confidence_threshold = confidence_threshold;
-    options.discovery = discovery;
-    options.ego_length = ego_length;
     let report = evaluate_loaded(&options, predictors, |line| tracing::info!("{line}"))?;
     if json {
         let text = serde_json::to_string_pretty(&report)

@@ -80,12 +80,30 @@ pub struct ProcessOptions {
     /// `EgoLength::Ground`: 0 when the base frame is on the road
     /// (base_footprint), e.g. -0.3 for a base_link at the rear axle 0.3 m up.
     pub road_z_m: f64,
+    /// Whether metadata-free windows' poses are refined by their images.
+    pub pose_refinement: PoseRefinement,
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
     pub discovery: DiscoveryConfig,
     /// A rig calibration discovered by an earlier pass, in place of the
     /// log's (`self_calibration`): the model then gets it as rig metadata.
     pub self_calibration: Option<SelfCalibration>,
+}
+
+/// Whether the poses of windows the model saw without metadata are moved to
+/// where the frames' images agree best (`photometric::refine_window_poses`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PoseRefinement {
+    /// The model's poses as they are.
+    Off,
+    /// Each frame's centre is searched, one frame at a time, for the best
+    /// correlation of its image with every other frame's through the
+    /// model's depth; the model's rotations stay. On the validation logs it
+    /// lifts the metadata-free poses and point clouds (docs/design-notes.md,
+    /// "Metadata-free poses from the images").
+    #[default]
+    Images,
 }
 
 /// How long a calibrated window's fused rig trajectory is made (its
@@ -137,6 +155,8 @@ pub struct StageTimes {
     pub preprocess_s: f64,
     pub model_s: f64,
     pub decode_s: f64,
+    /// Pose refinement by the images (`PoseRefinement::Images`).
+    pub refine_s: f64,
     pub stitch_s: f64,
     pub write_s: f64,
     pub total_s: f64,
@@ -151,6 +171,7 @@ impl StageTimes {
             ("preprocess", self.preprocess_s),
             ("model", self.model_s),
             ("decode", self.decode_s),
+            ("refine", self.refine_s),
             ("stitch", self.stitch_s),
             ("write", self.write_s),
         ]
@@ -194,6 +215,11 @@ pub struct ProcessReport {
     /// model's road lies at the calibrated camera height, and the median factor.
     pub ground_scaled_windows: usize,
     pub ground_depth_scale_median: Option<f64>,
+    /// Whether metadata-free windows' poses were refined by their images, in
+    /// how many windows, and how many frames moved there.
+    pub pose_refinement: PoseRefinement,
+    pub refined_windows: usize,
+    pub refined_frames: u64,
     /// Whether poses and points are in metres (from the rig calibration) or up to scale.
     pub metric: bool,
     pub scale_note: String,
@@ -359,6 +385,10 @@ pub fn process_self_calibrated(
     let first_options = ProcessOptions {
         metadata: Some(MetadataSelection::NONE),
         self_calibration: None,
+        // Discovery reads the rig raymaps, which the refinement does not touch, and
+        // the first pass's poses are thrown away (but where no calibration comes of
+        // it: that output then keeps the model's poses, as its report says).
+        pose_refinement: PoseRefinement::Off,
         ..discover_options.clone()
     };
     let first = process_scanned_with_sink(
@@ -559,6 +589,9 @@ pub fn process_scanned_with_sink(
         rigid_rig: options.rigid_rig,
         ego_gain: options.ego_gain.clone(),
         ego_length: options.ego_length,
+        pose_refinement: options.pose_refinement,
+        refined_windows: 0,
+        refined_frames: 0,
         // The road frame: the base frame lowered (or raised) to the road.
         road_from_base: Isometry3::translation(0.0, 0.0, -options.road_z_m),
         photometric_stretches: Vec::new(),
@@ -705,6 +738,9 @@ pub fn process_scanned_with_sink(
         ground_depth_scale_median: crate::util::stats::median(
             state.ground_depth_scales.iter().copied(),
         ),
+        pose_refinement: options.pose_refinement,
+        refined_windows: state.refined_windows,
+        refined_frames: state.refined_frames,
         metric: metric && metric_units,
         scale_note,
         alignment: state.alignment,
@@ -851,6 +887,18 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             "ground_scaled_windows".to_string(),
             report.ground_scaled_windows.to_string(),
         ),
+        (
+            "pose_refinement".to_string(),
+            match report.pose_refinement {
+                PoseRefinement::Off => "off",
+                PoseRefinement::Images => "images",
+            }
+            .to_string(),
+        ),
+        (
+            "refined_windows".to_string(),
+            report.refined_windows.to_string(),
+        ),
         ("metric".to_string(), report.metric.to_string()),
         ("scale_note".to_string(), report.scale_note.clone()),
         ("sync".to_string(), report.sync.join("; ")),
@@ -880,6 +928,10 @@ struct RunState {
     rigid_rig: RigidRig,
     ego_gain: EgoGain,
     ego_length: EgoLength,
+    pose_refinement: PoseRefinement,
+    /// Metadata-free windows refined by their images, and their frames that moved.
+    refined_windows: usize,
+    refined_frames: u64,
     /// Base frame to the road frame (the road at z = 0), for `EgoLength::Ground`.
     road_from_base: Isometry3<f64>,
     /// Per calibrated window whose trajectory length the images chose, that stretch.
@@ -913,6 +965,29 @@ impl RunState {
 
         let clock = Instant::now();
         let mut cameras = decode_window(window, &predictions, rig)?;
+        times.decode_s += clock.elapsed().as_secs_f64();
+        let clock = Instant::now();
+        // Only where the model saw no metadata: those poses are the weak ones, and moving
+        // frames of a window placed from the rig calibration would undo it.
+        let metadata_free = window.frames.iter().all(|f| {
+            f.metadata.camera_id.is_none()
+                && f.metadata.time_s.is_none()
+                && f.metadata.rig_raymap.is_none()
+        });
+        if self.pose_refinement == PoseRefinement::Images
+            && metadata_free
+            && predictor.predicts_depth()
+        {
+            let moved = photometric::refine_window_poses(
+                &mut cameras,
+                window,
+                &photometric::IMAGE_POSE_SEARCH,
+            );
+            self.refined_windows += 1;
+            self.refined_frames += moved as u64;
+        }
+        times.refine_s += clock.elapsed().as_secs_f64();
+        let clock = Instant::now();
         if self.rigid_rig != RigidRig::Off {
             // The model shrinks the ego motion by how many cameras the window has.
             let window_cameras: BTreeSet<usize> = window.frames.iter().map(|f| f.camera).collect();

@@ -1,7 +1,7 @@
 //! Photometric agreement between the frames of one window under candidate
 //! poses: each frame's points (the model's depth, in its own camera) are
-//! carried into another frame of a different timestep and the two images are
-//! compared there by normalized cross-correlation.
+//! carried into another frame and the two images are compared there by
+//! normalized cross-correlation.
 //!
 //! `rigid` uses it to choose how far the fused rig moves between timesteps
 //! (`process --ego-length images`): the small models get the direction of
@@ -10,13 +10,17 @@
 //! the images can settle, in the units of the model's depth. That depth's
 //! own scale error is left in, which is why this is not the default
 //! (docs/design-notes.md, "Trajectory length").
+//!
+//! `refine_window_poses` uses it to move each frame of a metadata-free
+//! window to where its image agrees with all the others' (of any timestep):
+//! `process --pose-refinement images`, the default.
 
-use nalgebra::{Isometry3, Point3, Vector3};
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
-use super::decode::DecodedFrame;
+use super::decode::{DecodedFrame, WindowCameras};
 use crate::camera::Intrinsics;
-use crate::rig::WindowFrame;
+use crate::rig::{RigWindow, WindowFrame};
 
 /// Fewest compared pixels for a pair to count: below this the correlation is
 /// noise.
@@ -328,6 +332,212 @@ pub fn best_stretch(
     Some(stretch)
 }
 
+/// How far [`refine_poses`] searches around each frame's pose.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseSearch {
+    /// First translation step, as a fraction of the window's median point
+    /// depth (the model's units); the search halves it down to 1/64 of it.
+    pub translation_step: f64,
+    /// First rotation step (radians) about each camera axis; 0 keeps the
+    /// model's rotations.
+    pub rotation_step_rad: f64,
+    /// Passes over all frames: a frame moved early is scored against
+    /// frames that have not moved yet, so one pass leaves some of the gain.
+    pub rounds: usize,
+}
+
+/// The search of `process --pose-refinement images`, chosen on the
+/// validation logs (docs/design-notes.md, "Metadata-free poses from the
+/// images").
+pub const IMAGE_POSE_SEARCH: PoseSearch = PoseSearch {
+    translation_step: 0.8,
+    rotation_step_rad: 0.0,
+    rounds: 3,
+};
+
+/// Pairs of frame `moved` with every other frame, both ways, that score at
+/// the current poses: (other frame, whether `moved` is carried into it,
+/// pixels compared).
+fn scored_pairs(
+    moved: usize,
+    poses: &[Isometry3<f64>],
+    views: &[Option<PhotoView>],
+) -> Vec<(usize, bool, f64)> {
+    let mut pairs = Vec::new();
+    let Some(Some(view)) = views.get(moved) else {
+        return pairs;
+    };
+    for (other, other_view) in views.iter().enumerate() {
+        let Some(other_view) = other_view.as_ref().filter(|_| other != moved) else {
+            continue;
+        };
+        if let Some(s) = pair_score(view, &poses[moved], other_view, &poses[other]) {
+            pairs.push((other, true, s.pixels as f64));
+        }
+        if let Some(s) = pair_score(other_view, &poses[other], view, &poses[moved]) {
+            pairs.push((other, false, s.pixels as f64));
+        }
+    }
+    pairs
+}
+
+/// Dissimilarity of frame `moved`, posed at `pose`, with the other frames:
+/// `1 - correlation` of `pairs`, weighted by their pixel counts when the
+/// search began, so that a pose cannot win by looking away from the others
+/// (a pair that no longer scores counts as uncorrelated).
+fn frame_dissimilarity(
+    moved: usize,
+    pose: &Isometry3<f64>,
+    poses: &[Isometry3<f64>],
+    views: &[Option<PhotoView>],
+    pairs: &[(usize, bool, f64)],
+) -> f64 {
+    let Some(Some(view)) = views.get(moved) else {
+        return 0.0;
+    };
+    let (mut weighted, mut total) = (0.0, 0.0);
+    for &(other, forward, weight) in pairs {
+        let Some(Some(other_view)) = views.get(other) else {
+            continue;
+        };
+        let score = if forward {
+            pair_score(view, pose, other_view, &poses[other])
+        } else {
+            pair_score(other_view, &poses[other], view, pose)
+        };
+        weighted += weight * (1.0 - score.map_or(0.0, |s| s.correlation));
+        total += weight;
+    }
+    if total > 0.0 {
+        weighted / total
+    } else {
+        0.0
+    }
+}
+
+/// Moves every frame but `reference`, one at a time, to where its image
+/// agrees best with all the other frames' (of any timestep) through the
+/// model's depth: a pattern search along the camera axes from
+/// `translation_step` (and `search.rotation_step_rad`) down to 1/64 of it,
+/// `search.rounds` times over. Frames without a view stay. Returns how many
+/// frames moved.
+pub fn refine_poses(
+    poses: &mut [Isometry3<f64>],
+    views: &[Option<PhotoView>],
+    reference: usize,
+    translation_step: f64,
+    search: &PoseSearch,
+) -> usize {
+    let directions = if search.rotation_step_rad > 0.0 {
+        12
+    } else {
+        6
+    };
+    let mut moved_frames = vec![false; poses.len()];
+    for _ in 0..search.rounds {
+        for moved in 0..poses.len() {
+            if moved == reference {
+                continue;
+            }
+            let pairs = scored_pairs(moved, poses, views);
+            if pairs.is_empty() {
+                continue;
+            }
+            let mut pose = poses[moved];
+            let mut best = frame_dissimilarity(moved, &pose, poses, views, &pairs);
+            let mut size = 1.0;
+            while size > 1.0 / 64.0 {
+                let candidates: Vec<Isometry3<f64>> = (0..directions)
+                    .map(|k| {
+                        let mut axis = Vector3::zeros();
+                        axis[(k / 2) % 3] = if k % 2 == 0 { size } else { -size };
+                        let mut candidate = pose;
+                        if k < 6 {
+                            candidate.translation.vector += axis * translation_step;
+                        } else {
+                            candidate.rotation *=
+                                UnitQuaternion::from_scaled_axis(axis * search.rotation_step_rad);
+                        }
+                        candidate
+                    })
+                    .collect();
+                let costs: Vec<f64> = candidates
+                    .par_iter()
+                    .map(|c| frame_dissimilarity(moved, c, poses, views, &pairs))
+                    .collect();
+                match costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)) {
+                    Some((k, &cost)) if cost < best => {
+                        best = cost;
+                        pose = candidates[k];
+                        moved_frames[moved] = true;
+                    }
+                    _ => size /= 2.0,
+                }
+            }
+            poses[moved] = pose;
+        }
+    }
+    moved_frames.iter().filter(|&&m| m).count()
+}
+
+/// [`refine_poses`] on a decoded window, whose frames' model-resolution
+/// images are in `window`: the frame nearest the window's reference frame
+/// stays, the steps scale with the median depth of the window's points.
+/// Returns how many frames moved (0 when the window has no usable view).
+pub fn refine_window_poses(
+    cameras: &mut WindowCameras,
+    window: &RigWindow,
+    search: &PoseSearch,
+) -> usize {
+    let views: Vec<Option<PhotoView>> = cameras
+        .frames
+        .iter()
+        .map(|decoded| {
+            let frame = window
+                .frames
+                .iter()
+                .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)?;
+            PhotoView::new(
+                frame,
+                decoded,
+                frame.letterbox.intrinsics_to_model(&decoded.intrinsics),
+            )
+        })
+        .collect();
+    let mut depths: Vec<f64> = cameras
+        .frames
+        .iter()
+        .flat_map(|f| f.points_cam.iter().map(|p| p[2] as f64))
+        .filter(|z| z.is_finite() && *z > 0.0)
+        .collect();
+    if depths.is_empty() {
+        return 0;
+    }
+    let middle = depths.len() / 2;
+    let depth = *depths
+        .select_nth_unstable_by(middle, |a, b| a.total_cmp(b))
+        .1;
+    let mut poses: Vec<Isometry3<f64>> = cameras.frames.iter().map(|f| f.ref_from_cam).collect();
+    let offset =
+        |pose: &Isometry3<f64>| pose.translation.vector.norm() / depth + pose.rotation.angle();
+    let Some(reference) =
+        (0..poses.len()).min_by(|&a, &b| offset(&poses[a]).total_cmp(&offset(&poses[b])))
+    else {
+        return 0;
+    };
+    let moved = refine_poses(
+        &mut poses,
+        &views,
+        reference,
+        search.translation_step * depth,
+        search,
+    );
+    for (frame, pose) in cameras.frames.iter_mut().zip(poses) {
+        frame.ref_from_cam = pose;
+    }
+    moved
+}
+
 /// Least photometric dissimilarity this far below both ends of the curve
 /// counts as a minimum; a flatter curve (a trajectory that barely moves, so
 /// stretching it changes nothing) leaves the stretch to the ego gain.
@@ -561,6 +771,92 @@ mod tests {
         };
         let stretch = best_stretch(poses_at, &views, 1.0).expect("a clear minimum");
         assert!((stretch - 2.5).abs() < 0.1, "stretch {stretch}");
+    }
+
+    /// Centres of four cameras along the wall and the "model's" guesses:
+    /// the first (the reference) right, the others off by up to 0.8 m.
+    fn displaced_centres() -> (Vec<Vector3<f64>>, Vec<Isometry3<f64>>) {
+        let truth: Vec<Vector3<f64>> = (0..4)
+            .map(|t| Vector3::new(1.2 * t as f64, 0.3 * t as f64, 0.0))
+            .collect();
+        let errors = [
+            Vector3::zeros(),
+            Vector3::new(0.6, -0.3, 0.0),
+            Vector3::new(-0.5, 0.4, 0.8),
+            Vector3::new(0.3, 0.5, -0.6),
+        ];
+        let guesses = truth
+            .iter()
+            .zip(errors)
+            .map(|(c, e)| Isometry3::from_parts(Translation3::from(c + e), Default::default()))
+            .collect();
+        (truth, guesses)
+    }
+
+    #[test]
+    fn refinement_moves_displaced_centres_back_to_where_the_images_agree() {
+        let (truth, mut poses) = displaced_centres();
+        let views: Vec<Option<PhotoView>> = truth.iter().map(|c| Some(wall_view(*c))).collect();
+        let error = |poses: &[Isometry3<f64>]| -> Vec<f64> {
+            poses
+                .iter()
+                .zip(&truth)
+                .map(|(p, c)| (p.translation.vector - c).norm())
+                .collect()
+        };
+        let before = error(&poses);
+        let search = PoseSearch {
+            translation_step: 0.1,
+            rotation_step_rad: 0.0,
+            // Each frame is first scored against others still off: after two
+            // rounds they agree with each other about 0.1 m from the reference.
+            rounds: 4,
+        };
+        let moved = refine_poses(
+            &mut poses,
+            &views,
+            0,
+            search.translation_step * WALL_Z,
+            &search,
+        );
+        let after = error(&poses);
+        assert_eq!(moved, 3, "every frame but the reference moves");
+        assert_eq!(after[0], 0.0, "the reference stays");
+        for (k, (b, a)) in before.iter().zip(&after).enumerate().skip(1) {
+            // The finest step is 1.2 m / 64, about 2 cm.
+            assert!(
+                *a < 0.1 && *a < b / 5.0,
+                "frame {k}: {b:.3} m off before, {a:.3} m after"
+            );
+        }
+        for pose in &poses {
+            assert_eq!(pose.rotation, UnitQuaternion::identity(), "rotations stay");
+        }
+    }
+
+    #[test]
+    fn refinement_leaves_frames_without_a_view_and_correct_poses_alone() {
+        let (truth, guesses) = displaced_centres();
+        // Frame 2 has no view: it stays, and the others still agree with each other.
+        let mut poses = guesses.clone();
+        let views: Vec<Option<PhotoView>> = truth
+            .iter()
+            .enumerate()
+            .map(|(k, c)| (k != 2).then(|| wall_view(*c)))
+            .collect();
+        refine_poses(&mut poses, &views, 0, 1.2, &IMAGE_POSE_SEARCH);
+        assert_eq!(poses[2], guesses[2]);
+        assert!((poses[1].translation.vector - truth[1]).norm() < 0.1);
+        // Poses that already agree are not moved.
+        let mut exact: Vec<Isometry3<f64>> = truth
+            .iter()
+            .map(|c| Isometry3::from_parts(Translation3::from(*c), Default::default()))
+            .collect();
+        let all_views: Vec<Option<PhotoView>> = truth.iter().map(|c| Some(wall_view(*c))).collect();
+        refine_poses(&mut exact, &all_views, 0, 1.2, &IMAGE_POSE_SEARCH);
+        for (pose, c) in exact.iter().zip(&truth) {
+            assert!((pose.translation.vector - c).norm() < 0.05, "{pose:?}");
+        }
     }
 
     #[test]
