@@ -480,6 +480,14 @@ pub fn refine_poses(
     moved_frames.iter().filter(|&&m| m).count()
 }
 
+/// The window frame a decoded frame came from.
+pub fn window_frame<'a>(window: &'a RigWindow, decoded: &DecodedFrame) -> Option<&'a WindowFrame> {
+    window
+        .frames
+        .iter()
+        .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)
+}
+
 /// [`refine_poses`] on a decoded window, whose frames' model-resolution
 /// images are in `window`: the frame nearest the window's reference frame
 /// stays, the steps scale with the median depth of the window's points.
@@ -493,10 +501,7 @@ pub fn refine_window_poses(
         .frames
         .iter()
         .map(|decoded| {
-            let frame = window
-                .frames
-                .iter()
-                .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)?;
+            let frame = window_frame(window, decoded)?;
             PhotoView::new(
                 frame,
                 decoded,

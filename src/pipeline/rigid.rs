@@ -16,7 +16,9 @@ use crate::rig::RigWindow;
 use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
-use super::photometric::{best_stretch, PhotoView, PosedFrames, GROUND_CAMERA_HEIGHT_M};
+use super::photometric::{
+    best_stretch, window_frame, PhotoView, PosedFrames, GROUND_CAMERA_HEIGHT_M,
+};
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
 /// Only frames whose rig raymap the model was given and whose metric
@@ -51,10 +53,7 @@ pub fn fuse_rig_timesteps(
             .frames
             .iter()
             .map(|decoded| {
-                let frame = window
-                    .frames
-                    .iter()
-                    .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)?;
+                let frame = window_frame(window, decoded)?;
                 let intrinsics = frame.model_intrinsics.clone()?;
                 match depth {
                     PhotoDepth::Model => PhotoView::new(frame, decoded, intrinsics),
