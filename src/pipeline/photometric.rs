@@ -417,8 +417,9 @@ fn frame_dissimilarity(
 
 /// Moves every frame but `reference`, one at a time, to where its image
 /// agrees best with all the other frames' (of any timestep) through the
-/// model's depth: a pattern search along the camera axes from
-/// `translation_step` (and `search.rotation_step_rad`) down to 1/64 of it,
+/// model's depth: a pattern search along the window frame's axes from
+/// `translation_step` (and about the camera's axes from
+/// `search.rotation_step_rad`) down to 1/64 of it,
 /// `search.rounds` times over. Frames without a view stay. Returns how many
 /// frames moved.
 pub fn refine_poses(
