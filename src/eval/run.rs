@@ -319,9 +319,10 @@ struct Setting {
     pose_refinement: Option<PoseRefinement>,
 }
 
-/// Settings whose points go into the pointmap table.
+/// Settings whose points go into the pointmap table: the model's own (Unstr,
+/// refined, Calib) and the clouds `process --metadata none` writes.
 fn scores_points(label: &str) -> bool {
-    matches!(label, "none" | "none-images" | "all")
+    matches!(label, "none" | "none-images" | "none-rigid" | "all")
 }
 
 /// The metadata settings of the tables. Every setting runs the pipeline as
