@@ -945,6 +945,23 @@ struct RunState {
 }
 
 impl RunState {
+    /// `photometric::refine_window_poses` with the run's search, counted.
+    fn refine(
+        &mut self,
+        cameras: &mut WindowCameras,
+        window: &RigWindow,
+        moves: photometric::Moves,
+    ) {
+        let moved = photometric::refine_window_poses(
+            cameras,
+            window,
+            &photometric::IMAGE_POSE_SEARCH,
+            moves,
+        );
+        self.refined_windows += 1;
+        self.refined_frames += moved as u64;
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn run_window(
         &mut self,
@@ -974,20 +991,20 @@ impl RunState {
                 && f.metadata.time_s.is_none()
                 && f.metadata.rig_raymap.is_none()
         });
-        if self.pose_refinement == PoseRefinement::Images
+        let refine = self.pose_refinement == PoseRefinement::Images
             && metadata_free
-            && predictor.predicts_depth()
-        {
-            let moved = photometric::refine_window_poses(
-                &mut cameras,
-                window,
-                &photometric::IMAGE_POSE_SEARCH,
-            );
-            self.refined_windows += 1;
-            self.refined_frames += moved as u64;
+            && predictor.predicts_depth();
+        // With a rig estimated by channel, the rig is estimated from the model's poses
+        // first and only its trajectory is searched (below): frames moved one at a time
+        // lose the shape of the rig, which the model's poses hold better than its ego
+        // motion (docs/design-notes.md, "Metadata-free poses from the images").
+        let refine_rig_trajectory = refine && self.rigid_rig == RigidRig::Estimated;
+        if refine && !refine_rig_trajectory {
+            self.refine(&mut cameras, window, photometric::Moves::Frames);
         }
         times.refine_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
+        let mut estimated_frames = 0;
         if self.rigid_rig != RigidRig::Off {
             // The model shrinks the ego motion by how many cameras the window has.
             let window_cameras: BTreeSet<usize> = window.frames.iter().map(|f| f.camera).collect();
@@ -1007,12 +1024,24 @@ impl RunState {
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);
             if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
-                self.estimated_rig_frames +=
-                    estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated)
-                        as u64;
+                estimated_frames =
+                    estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated);
+                self.estimated_rig_frames += estimated_frames as u64;
             }
         }
         times.decode_s += clock.elapsed().as_secs_f64();
+        if refine_rig_trajectory {
+            let clock = Instant::now();
+            // A window the rig could not be estimated in (one channel, one timestep)
+            // is refined frame by frame.
+            let moves = if estimated_frames > 0 {
+                photometric::Moves::Timesteps
+            } else {
+                photometric::Moves::Frames
+            };
+            self.refine(&mut cameras, window, moves);
+            times.refine_s += clock.elapsed().as_secs_f64();
+        }
         self.assumed_intrinsics += cameras.assumed_intrinsics;
         for failure in &cameras.failures {
             self.failures += 1;

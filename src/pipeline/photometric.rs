@@ -15,6 +15,8 @@
 //! window to where its image agrees with all the others' (of any timestep):
 //! `process --pose-refinement images`, the default.
 
+use std::collections::BTreeMap;
+
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use rayon::prelude::*;
 
@@ -355,49 +357,51 @@ pub const IMAGE_POSE_SEARCH: PoseSearch = PoseSearch {
     rounds: 3,
 };
 
-/// Pairs of frame `moved` with every other frame, both ways, that score at
-/// the current poses: (other frame, whether `moved` is carried into it,
-/// pixels compared).
+/// Pairs of each frame of `group` with every frame outside it, both ways,
+/// that score at the current poses: (member, other frame, whether the
+/// member is carried into the other, pixels compared). Pairs inside the
+/// group do not change when it moves as one.
 fn scored_pairs(
-    moved: usize,
+    group: &[usize],
     poses: &[Isometry3<f64>],
     views: &[Option<PhotoView>],
-) -> Vec<(usize, bool, f64)> {
+) -> Vec<(usize, usize, bool, f64)> {
     let mut pairs = Vec::new();
-    let Some(Some(view)) = views.get(moved) else {
-        return pairs;
-    };
-    for (other, other_view) in views.iter().enumerate() {
-        let Some(other_view) = other_view.as_ref().filter(|_| other != moved) else {
+    for &member in group {
+        let Some(Some(view)) = views.get(member) else {
             continue;
         };
-        if let Some(s) = pair_score(view, &poses[moved], other_view, &poses[other]) {
-            pairs.push((other, true, s.pixels as f64));
-        }
-        if let Some(s) = pair_score(other_view, &poses[other], view, &poses[moved]) {
-            pairs.push((other, false, s.pixels as f64));
+        for (other, other_view) in views.iter().enumerate() {
+            let Some(other_view) = other_view.as_ref().filter(|_| !group.contains(&other)) else {
+                continue;
+            };
+            if let Some(s) = pair_score(view, &poses[member], other_view, &poses[other]) {
+                pairs.push((member, other, true, s.pixels as f64));
+            }
+            if let Some(s) = pair_score(other_view, &poses[other], view, &poses[member]) {
+                pairs.push((member, other, false, s.pixels as f64));
+            }
         }
     }
     pairs
 }
 
-/// Dissimilarity of frame `moved`, posed at `pose`, with the other frames:
-/// `1 - correlation` of `pairs`, weighted by their pixel counts when the
-/// search began, so that a pose cannot win by looking away from the others
-/// (a pair that no longer scores counts as uncorrelated).
-fn frame_dissimilarity(
-    moved: usize,
-    pose: &Isometry3<f64>,
+/// Dissimilarity of a group's frames, posed at `moved` (frame -> pose), with
+/// the frames outside it: `1 - correlation` of `pairs`, weighted by their
+/// pixel counts when the search began, so that a pose cannot win by looking
+/// away from the others (a pair that no longer scores counts as
+/// uncorrelated).
+fn group_dissimilarity(
+    moved: &BTreeMap<usize, Isometry3<f64>>,
     poses: &[Isometry3<f64>],
     views: &[Option<PhotoView>],
-    pairs: &[(usize, bool, f64)],
+    pairs: &[(usize, usize, bool, f64)],
 ) -> f64 {
-    let Some(Some(view)) = views.get(moved) else {
-        return 0.0;
-    };
     let (mut weighted, mut total) = (0.0, 0.0);
-    for &(other, forward, weight) in pairs {
-        let Some(Some(other_view)) = views.get(other) else {
+    for &(member, other, forward, weight) in pairs {
+        let (Some(Some(view)), Some(Some(other_view)), Some(pose)) =
+            (views.get(member), views.get(other), moved.get(&member))
+        else {
             continue;
         };
         let score = if forward {
@@ -429,6 +433,22 @@ pub fn refine_poses(
     translation_step: f64,
     search: &PoseSearch,
 ) -> usize {
+    let groups: Vec<Vec<usize>> = (0..poses.len()).map(|k| vec![k]).collect();
+    refine_groups(poses, views, &groups, reference, translation_step, search)
+}
+
+/// [`refine_poses`] with frames moved in groups: every group but the one
+/// holding `reference` moves as one, all its frames by the same step (a
+/// rotation step turns each about its own axes), so that the group's
+/// relative poses stay. Returns how many frames moved.
+pub fn refine_groups(
+    poses: &mut [Isometry3<f64>],
+    views: &[Option<PhotoView>],
+    groups: &[Vec<usize>],
+    reference: usize,
+    translation_step: f64,
+    search: &PoseSearch,
+) -> usize {
     let directions = if search.rotation_step_rad > 0.0 {
         12
     } else {
@@ -436,49 +456,70 @@ pub fn refine_poses(
     };
     let mut moved_frames = vec![false; poses.len()];
     for _ in 0..search.rounds {
-        for moved in 0..poses.len() {
-            if moved == reference {
+        for group in groups {
+            if group.contains(&reference) || group.iter().any(|&k| k >= poses.len()) {
                 continue;
             }
-            let pairs = scored_pairs(moved, poses, views);
+            let pairs = scored_pairs(group, poses, views);
             if pairs.is_empty() {
                 continue;
             }
-            let mut pose = poses[moved];
-            let mut best = frame_dissimilarity(moved, &pose, poses, views, &pairs);
+            let mut moved: BTreeMap<usize, Isometry3<f64>> =
+                group.iter().map(|&k| (k, poses[k])).collect();
+            let mut best = group_dissimilarity(&moved, poses, views, &pairs);
+            let mut improved = false;
             let mut size = 1.0;
             while size > 1.0 / 64.0 {
-                let candidates: Vec<Isometry3<f64>> = (0..directions)
+                let candidates: Vec<BTreeMap<usize, Isometry3<f64>>> = (0..directions)
                     .map(|k| {
                         let mut axis = Vector3::zeros();
                         axis[(k / 2) % 3] = if k % 2 == 0 { size } else { -size };
-                        let mut candidate = pose;
-                        if k < 6 {
-                            candidate.translation.vector += axis * translation_step;
-                        } else {
-                            candidate.rotation *=
-                                UnitQuaternion::from_scaled_axis(axis * search.rotation_step_rad);
-                        }
-                        candidate
+                        moved
+                            .iter()
+                            .map(|(&frame, pose)| {
+                                let mut candidate = *pose;
+                                if k < 6 {
+                                    candidate.translation.vector += axis * translation_step;
+                                } else {
+                                    candidate.rotation *= UnitQuaternion::from_scaled_axis(
+                                        axis * search.rotation_step_rad,
+                                    );
+                                }
+                                (frame, candidate)
+                            })
+                            .collect()
                     })
                     .collect();
                 let costs: Vec<f64> = candidates
                     .par_iter()
-                    .map(|c| frame_dissimilarity(moved, c, poses, views, &pairs))
+                    .map(|c| group_dissimilarity(c, poses, views, &pairs))
                     .collect();
                 match costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1)) {
                     Some((k, &cost)) if cost < best => {
                         best = cost;
-                        pose = candidates[k];
-                        moved_frames[moved] = true;
+                        moved = candidates[k].clone();
+                        improved = true;
                     }
                     _ => size /= 2.0,
                 }
             }
-            poses[moved] = pose;
+            for (frame, pose) in moved {
+                poses[frame] = pose;
+                moved_frames[frame] |= improved;
+            }
         }
     }
     moved_frames.iter().filter(|&&m| m).count()
+}
+
+/// What [`refine_window_poses`] moves as one.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Moves {
+    /// Each frame on its own (frames of unknown timesteps).
+    Frames,
+    /// All frames of a timestep together: a rig placed as one rigid body
+    /// keeps its shape, and only its trajectory is searched.
+    Timesteps,
 }
 
 /// The window frame a decoded frame came from.
@@ -497,6 +538,7 @@ pub fn refine_window_poses(
     cameras: &mut WindowCameras,
     window: &RigWindow,
     search: &PoseSearch,
+    moves: Moves,
 ) -> usize {
     let views: Vec<Option<PhotoView>> = cameras
         .frames
@@ -531,9 +573,20 @@ pub fn refine_window_poses(
     else {
         return 0;
     };
-    let moved = refine_poses(
+    let groups: Vec<Vec<usize>> = match moves {
+        Moves::Frames => (0..poses.len()).map(|k| vec![k]).collect(),
+        Moves::Timesteps => {
+            let mut by_timestep: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+            for (k, frame) in cameras.frames.iter().enumerate() {
+                by_timestep.entry(frame.timestep).or_default().push(k);
+            }
+            by_timestep.into_values().collect()
+        }
+    };
+    let moved = refine_groups(
         &mut poses,
         &views,
+        &groups,
         reference,
         search.translation_step * depth,
         search,
@@ -863,6 +916,59 @@ mod tests {
         for (pose, c) in exact.iter().zip(&truth) {
             assert!((pose.translation.vector - c).norm() < 0.05, "{pose:?}");
         }
+    }
+
+    #[test]
+    fn a_group_moves_as_one_and_keeps_its_shape() {
+        // Two "timesteps" of two cameras each; the second timestep is off by
+        // one common offset, and its two cameras' relative pose is right.
+        let truth = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(0.4, 0.0, 0.0),
+            Vector3::new(1.2, 0.3, 0.0),
+            Vector3::new(1.6, 0.3, 0.0),
+        ];
+        let offset = Vector3::new(0.5, -0.4, 0.6);
+        let mut poses: Vec<Isometry3<f64>> = truth
+            .iter()
+            .enumerate()
+            .map(|(k, c)| {
+                let off = if k >= 2 { offset } else { Vector3::zeros() };
+                Isometry3::from_parts(Translation3::from(c + off), Default::default())
+            })
+            .collect();
+        let views: Vec<Option<PhotoView>> = truth.iter().map(|c| Some(wall_view(*c))).collect();
+        let groups = vec![vec![0, 1], vec![2, 3]];
+        let search = PoseSearch {
+            translation_step: 0.1,
+            rotation_step_rad: 0.0,
+            rounds: 2,
+        };
+        let moved = refine_groups(
+            &mut poses,
+            &views,
+            &groups,
+            1,
+            search.translation_step * WALL_Z,
+            &search,
+        );
+        assert_eq!(moved, 2, "the group without the reference moves");
+        for k in 0..2 {
+            assert_eq!(
+                poses[k].translation.vector, truth[k],
+                "frame {k} of the reference group stays"
+            );
+        }
+        let error = (poses[2].translation.vector - truth[2]).norm();
+        assert!(
+            error < 0.1 && error < offset.norm() / 5.0,
+            "{error:.3} m off"
+        );
+        let shape = poses[3].translation.vector - poses[2].translation.vector;
+        assert!(
+            (shape - (truth[3] - truth[2])).norm() < 1e-12,
+            "the group kept its shape: {shape:?}"
+        );
     }
 
     #[test]
