@@ -56,8 +56,9 @@ impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
 enum PoseRefinementArg {
     /// The model's poses as they are
     Off,
-    /// Each frame's centre moved to where its image agrees best with the window's other frames
-    /// through the model's depth (windows the model saw without metadata only; rotations stay)
+    /// Moved to where the images agree best with the window's other frames through the model's
+    /// depth (windows the model saw without metadata only; rotations stay): with a rig estimated
+    /// by channel (`--metadata none`) each timestep's rig as one, else each frame's centre
     Images,
 }
 

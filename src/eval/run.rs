@@ -332,9 +332,10 @@ fn scores_points(label: &str) -> bool {
 /// poses; "none-rigid" is what `process --metadata none` writes: Unstr placed
 /// from a rig estimated by channel and timestep, which the log tells the
 /// pipeline (not the model). The paper's Unstr row is the model's poses as
-/// they are; "none-images" is them refined by the images
-/// (`PoseRefinement::Images`), which "none-rigid" also is unless the
-/// evaluation turns the refinement off.
+/// they are; "none-images" is them refined by the images, frame by frame
+/// (`PoseRefinement::Images`). "none-rigid" is refined too, unless the
+/// evaluation turns the refinement off: the estimated rig's trajectory,
+/// each timestep's rig as one.
 fn settings() -> Vec<Setting> {
     let only = |f: &str| {
         f.parse::<MetadataSelection>()

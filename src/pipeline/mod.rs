@@ -97,11 +97,14 @@ pub struct ProcessOptions {
 pub enum PoseRefinement {
     /// The model's poses as they are.
     Off,
-    /// Each frame's centre is searched, one frame at a time, for the best
-    /// correlation of its image with every other frame's through the
-    /// model's depth; the model's rotations stay. On the validation logs it
-    /// lifts the metadata-free poses and point clouds (docs/design-notes.md,
-    /// "Metadata-free poses from the images").
+    /// Centres are searched for the best correlation of each image with
+    /// every other frame's through the model's depth; the model's
+    /// rotations stay. With a rig estimated by channel
+    /// (`RigidRig::Estimated`, `--metadata none`) each timestep's rig moves
+    /// as one after the rig is estimated; otherwise each frame moves on its
+    /// own. Held out it lifts the written metadata-free poses from 22.9 to
+    /// 46.0 mAA@30 (docs/design-notes.md, "Metadata-free poses from the
+    /// images").
     #[default]
     Images,
 }

@@ -11,8 +11,9 @@
 //! own scale error is left in, which is why this is not the default
 //! (docs/design-notes.md, "Trajectory length").
 //!
-//! `refine_window_poses` uses it to move each frame of a metadata-free
-//! window to where its image agrees with all the others' (of any timestep):
+//! `refine_window_poses` uses it to move the frames of a metadata-free
+//! window to where their images agree with all the others' (of any
+//! timestep), each frame on its own or each timestep's rig as one:
 //! `process --pose-refinement images`, the default.
 
 use std::collections::BTreeMap;
