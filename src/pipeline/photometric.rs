@@ -531,10 +531,12 @@ pub fn window_frame<'a>(window: &'a RigWindow, decoded: &DecodedFrame) -> Option
         .find(|f| f.timestep == decoded.timestep && f.camera == decoded.camera)
 }
 
-/// [`refine_poses`] on a decoded window, whose frames' model-resolution
-/// images are in `window`: the frame nearest the window's reference frame
-/// stays, the steps scale with the median depth of the window's points.
-/// Returns how many frames moved (0 when the window has no usable view).
+/// [`refine_groups`] on a decoded window, whose frames' model-resolution
+/// images are in `window`, moving what `moves` says as one: the frame
+/// nearest the window's reference frame (and its timestep, with
+/// `Moves::Timesteps`) stays, the steps scale with the median depth of the
+/// window's points. Returns how many frames moved (0 when the window has no
+/// usable view).
 pub fn refine_window_poses(
     cameras: &mut WindowCameras,
     window: &RigWindow,
