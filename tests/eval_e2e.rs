@@ -57,6 +57,14 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
             ("RRA@5", m.rra5),
             ("RTA@5", m.rta5),
             ("mAA@30", m.maa30),
+            (
+                "RTA@15 of one timestep",
+                m.rta15_one_timestep.unwrap_or(0.0),
+            ),
+            (
+                "RTA@15 across timesteps",
+                m.rta15_across_timesteps.unwrap_or(0.0),
+            ),
         ] {
             assert!(value > 99.99, "metadata {metadata}: {name} {value}");
         }
@@ -73,6 +81,10 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
     assert!(
         standing.ego_motion_scale.unwrap() < 0.5,
         "a rig standing still covers no ego motion: {standing:?}"
+    );
+    assert!(
+        standing.rta15_across_timesteps.unwrap() < 50.0,
+        "standing still, the pairs across timesteps point the wrong way: {standing:?}"
     );
     // Without images the rig's motion is unknown: standing still fails every cross-time
     // translation, driving straight misses the lane change.

@@ -189,6 +189,13 @@ pub struct PoseMetrics {
     /// direction scores cannot show it on same-camera pairs.
     #[serde(default)]
     pub ego_motion_scale: Option<f64>,
+    /// RTA@15 over the pairs of frames of one timestep (the rig's shape)
+    /// and over the pairs of different timesteps (mostly the ego motion);
+    /// see [`translation_accuracy_by_timestep`]. None without such pairs.
+    #[serde(default)]
+    pub rta15_one_timestep: Option<f64>,
+    #[serde(default)]
+    pub rta15_across_timesteps: Option<f64>,
     /// Number of frame pairs scored.
     pub pairs: usize,
 }
@@ -212,8 +219,38 @@ pub fn pose_metrics_from_errors(pair_errors: &[(f64, f64)]) -> Result<PoseMetric
         maa30: maa(pair_errors, 30),
         rotation_error_median_deg: median(rotations()).unwrap_or(f64::NAN),
         ego_motion_scale: None,
+        rta15_one_timestep: None,
+        rta15_across_timesteps: None,
         pairs: pair_errors.len(),
     })
+}
+
+/// RTA at `threshold_deg` over the frame pairs of one timestep and over
+/// those of different timesteps (`timesteps[k]` of frame k; pairs in the
+/// order of [`pose_pair_errors`]): whether a prediction gets the rig's shape
+/// or its motion wrong. None for a kind without pairs.
+pub fn translation_accuracy_by_timestep(
+    pair_errors: &[(f64, f64)],
+    timesteps: &[usize],
+    threshold_deg: f64,
+) -> (Option<f64>, Option<f64>) {
+    let (mut one, mut across) = (Vec::new(), Vec::new());
+    let mut pair = 0;
+    for i in 0..timesteps.len() {
+        for j in i + 1..timesteps.len() {
+            let Some(&(_, translation)) = pair_errors.get(pair) else {
+                break;
+            };
+            pair += 1;
+            if timesteps[i] == timesteps[j] {
+                one.push(translation);
+            } else {
+                across.push(translation);
+            }
+        }
+    }
+    let score = |errors: Vec<f64>| (!errors.is_empty()).then(|| accuracy_at(errors, threshold_deg));
+    (score(one), score(across))
 }
 
 /// RRA/RTA at 15° and 5° and mAA@30 over all frame pairs of `world_from_cam`
@@ -726,6 +763,39 @@ mod tests {
         assert_eq!(ego_motion_scale(&predicted, &truth, &[0, 0, 0, 0]), None);
         let creeping = [at(0.0, 0.0), at(0.0, 0.1), at(0.0, 0.2), at(0.0, 0.3)];
         assert_eq!(ego_motion_scale(&predicted, &creeping, &timesteps), None);
+    }
+
+    #[test]
+    fn translation_accuracy_splits_pairs_of_one_timestep_from_the_others() {
+        let at = |x: f64, z: f64| pose(0.0, 0.0, 0.0, Vector3::new(x, 0.0, z));
+        // Two cameras 1 m apart driving 5 m a step, over two timesteps; the
+        // prediction has the rig's shape right and does not move.
+        let truth = [at(0.0, 0.0), at(1.0, 0.0), at(0.0, 5.0), at(1.0, 5.0)];
+        let still = [at(0.0, 0.0), at(1.0, 0.0), at(0.0, 0.0), at(1.0, 0.0)];
+        let timesteps = [0, 0, 1, 1];
+        let errors = pose_pair_errors(&still, &truth).unwrap();
+        let (one, across) = translation_accuracy_by_timestep(&errors, &timesteps, 15.0);
+        assert_eq!(
+            one,
+            Some(100.0),
+            "both pairs of one timestep keep the baseline"
+        );
+        // Across timesteps: camera 0 to camera 1 of the next step is predicted
+        // along the baseline (x) but truly mostly along z; the same camera's
+        // two frames coincide (90 degrees). None is within 15 degrees.
+        assert_eq!(across, Some(0.0));
+        // The truth itself scores 100 on both, and a single timestep has no
+        // pairs across.
+        let errors = pose_pair_errors(&truth, &truth).unwrap();
+        assert_eq!(
+            translation_accuracy_by_timestep(&errors, &timesteps, 15.0),
+            (Some(100.0), Some(100.0))
+        );
+        let errors = pose_pair_errors(&truth[..2], &truth[..2]).unwrap();
+        assert_eq!(
+            translation_accuracy_by_timestep(&errors, &[0, 0], 15.0),
+            (Some(100.0), None)
+        );
     }
 
     #[test]

@@ -33,7 +33,8 @@ use nalgebra::{Isometry3, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use super::metrics::{
-    cluster_assignment, ego_motion_scale, point_metrics, pose_metrics, rig_id_accuracy, rig_maa,
+    cluster_assignment, ego_motion_scale, point_metrics, pose_metrics_from_errors,
+    pose_pair_errors, rig_id_accuracy, rig_maa, translation_accuracy_by_timestep, MetricsError,
     PointMetrics, PoseMetrics,
 };
 use super::truth::GroundTruth;
@@ -446,7 +447,7 @@ impl EvalSink<'_> {
                     .map_or_else(missing_pose, |d| d.ref_from_cam),
             );
         }
-        match pose_metrics(&predicted, &expected) {
+        match pose_metrics_by_timestep(&predicted, &expected, &timesteps) {
             Ok(mut m) => {
                 // Only metric windows have a scale to compare (Unstr is up to scale).
                 if output.cameras.metric {
@@ -530,11 +531,11 @@ impl EvalSink<'_> {
                     * base_from_cam,
             );
         }
-        if let Ok(mut m) = pose_metrics(&still, &expected) {
+        if let Ok(mut m) = pose_metrics_by_timestep(&still, &expected, &timesteps) {
             m.ego_motion_scale = ego_motion_scale(&still, &expected, &timesteps);
             self.scores.static_reference.push(m);
         }
-        if let Ok(mut m) = pose_metrics(&moving, &expected) {
+        if let Ok(mut m) = pose_metrics_by_timestep(&moving, &expected, &timesteps) {
             m.ego_motion_scale = ego_motion_scale(&moving, &expected, &timesteps);
             self.scores.velocity_reference.push(m);
         }
@@ -677,6 +678,20 @@ fn align_centres(
     })
 }
 
+/// `pose_metrics` with RTA@15 split into pairs of one timestep and pairs of
+/// different timesteps (`timesteps[k]` of frame k).
+fn pose_metrics_by_timestep(
+    predicted: &[Isometry3<f64>],
+    expected: &[Isometry3<f64>],
+    timesteps: &[usize],
+) -> Result<PoseMetrics, MetricsError> {
+    let errors = pose_pair_errors(predicted, expected)?;
+    let mut metrics = pose_metrics_from_errors(&errors)?;
+    (metrics.rta15_one_timestep, metrics.rta15_across_timesteps) =
+        translation_accuracy_by_timestep(&errors, timesteps, 15.0);
+    Ok(metrics)
+}
+
 fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
     if rows.is_empty() {
         return None;
@@ -692,6 +707,18 @@ fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
         maa30: average(|m| m.maa30),
         rotation_error_median_deg: average(|m| m.rotation_error_median_deg),
         ego_motion_scale: mean(&scales),
+        rta15_one_timestep: mean(
+            &rows
+                .iter()
+                .filter_map(|m| m.rta15_one_timestep)
+                .collect::<Vec<_>>(),
+        ),
+        rta15_across_timesteps: mean(
+            &rows
+                .iter()
+                .filter_map(|m| m.rta15_across_timesteps)
+                .collect::<Vec<_>>(),
+        ),
         pairs: rows.iter().map(|m| m.pairs).sum(),
     })
 }
@@ -1124,11 +1151,11 @@ impl fmt::Display for EvalReport {
         writeln!(f)?;
         writeln!(
             f,
-            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows; rot.med: median rotation error (deg); ego: predicted over true ego motion (metric runs)"
+            "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows; rot.med: median rotation error (deg); ego: predicted over true ego motion (metric runs); same-t / cross-t: RTA@15 over the pairs of one timestep (the rig's shape) / of different timesteps"
         )?;
         writeln!(
             f,
-            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>5} {:>7} {:>6}",
+            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>5} {:>7} {:>6} {:>6} {:>7}",
             "method (metadata)",
             "RRA@15",
             "RTA@15",
@@ -1138,7 +1165,9 @@ impl fmt::Display for EvalReport {
             "rot.med",
             "ego",
             "windows",
-            "pairs"
+            "pairs",
+            "same-t",
+            "cross-t"
         )?;
         for row in &self.pose {
             let m = row.metrics.as_ref();
@@ -1154,7 +1183,7 @@ impl fmt::Display for EvalReport {
             };
             writeln!(
                 f,
-                "{:<48} {} {} {} {} {} {} {} {:>7} {:>6}",
+                "{:<48} {} {} {} {} {} {} {} {:>7} {:>6} {} {}",
                 name,
                 cell(m.map(|m| m.rra15), 6, 1),
                 cell(m.map(|m| m.rta15), 6, 1),
@@ -1164,7 +1193,9 @@ impl fmt::Display for EvalReport {
                 cell(m.map(|m| m.rotation_error_median_deg), 7, 1),
                 cell(m.and_then(|m| m.ego_motion_scale), 5, 2),
                 row.windows,
-                m.map_or(0, |m| m.pairs)
+                m.map_or(0, |m| m.pairs),
+                cell(m.and_then(|m| m.rta15_one_timestep), 6, 1),
+                cell(m.and_then(|m| m.rta15_across_timesteps), 7, 1)
             )?;
         }
         writeln!(f)?;
