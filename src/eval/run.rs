@@ -698,7 +698,9 @@ fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
     }
     let n = rows.len() as f64;
     let average = |f: fn(&PoseMetrics) -> f64| rows.iter().map(f).sum::<f64>() / n;
-    let scales: Vec<f64> = rows.iter().filter_map(|m| m.ego_motion_scale).collect();
+    // Windows without the value (not metric, no such pair) are left out.
+    let mean_of =
+        |f: fn(&PoseMetrics) -> Option<f64>| mean(&rows.iter().filter_map(f).collect::<Vec<f64>>());
     Some(PoseMetrics {
         rra15: average(|m| m.rra15),
         rta15: average(|m| m.rta15),
@@ -706,19 +708,9 @@ fn mean_pose(rows: &[PoseMetrics]) -> Option<PoseMetrics> {
         rta5: average(|m| m.rta5),
         maa30: average(|m| m.maa30),
         rotation_error_median_deg: average(|m| m.rotation_error_median_deg),
-        ego_motion_scale: mean(&scales),
-        rta15_one_timestep: mean(
-            &rows
-                .iter()
-                .filter_map(|m| m.rta15_one_timestep)
-                .collect::<Vec<_>>(),
-        ),
-        rta15_across_timesteps: mean(
-            &rows
-                .iter()
-                .filter_map(|m| m.rta15_across_timesteps)
-                .collect::<Vec<_>>(),
-        ),
+        ego_motion_scale: mean_of(|m| m.ego_motion_scale),
+        rta15_one_timestep: mean_of(|m| m.rta15_one_timestep),
+        rta15_across_timesteps: mean_of(|m| m.rta15_across_timesteps),
         pairs: rows.iter().map(|m| m.pairs).sum(),
     })
 }

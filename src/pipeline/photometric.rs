@@ -335,7 +335,7 @@ pub fn best_stretch(
     Some(stretch)
 }
 
-/// How far [`refine_poses`] searches around each frame's pose.
+/// How far [`refine_groups`] searches around each group's poses.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSearch {
     /// First translation step, as a fraction of the window's median point
@@ -420,28 +420,15 @@ fn group_dissimilarity(
     }
 }
 
-/// Moves every frame but `reference`, one at a time, to where its image
-/// agrees best with all the other frames' (of any timestep) through the
-/// model's depth: a pattern search along the window frame's axes from
-/// `translation_step` (and about the camera's axes from
-/// `search.rotation_step_rad`) down to 1/64 of it,
-/// `search.rounds` times over. Frames without a view stay. Returns how many
-/// frames moved.
-pub fn refine_poses(
-    poses: &mut [Isometry3<f64>],
-    views: &[Option<PhotoView>],
-    reference: usize,
-    translation_step: f64,
-    search: &PoseSearch,
-) -> usize {
-    let groups: Vec<Vec<usize>> = (0..poses.len()).map(|k| vec![k]).collect();
-    refine_groups(poses, views, &groups, reference, translation_step, search)
-}
-
-/// [`refine_poses`] with frames moved in groups: every group but the one
-/// holding `reference` moves as one, all its frames by the same step (a
-/// rotation step turns each about its own axes), so that the group's
-/// relative poses stay. Returns how many frames moved.
+/// Moves every group of frames but the one holding `reference`, one group
+/// at a time and all its frames by the same step (so that the group's
+/// relative poses stay), to where its images agree best with all the other
+/// frames' (of any timestep) through the model's depth: a pattern search
+/// along the window frame's axes from `translation_step` (and about each
+/// camera's axes from `search.rotation_step_rad`) down to 1/64 of it,
+/// `search.rounds` times over. Frames without a view stay;
+/// [`single_frames`] moves each frame on its own. Returns how many frames
+/// moved.
 pub fn refine_groups(
     poses: &mut [Isometry3<f64>],
     views: &[Option<PhotoView>],
@@ -513,6 +500,11 @@ pub fn refine_groups(
     moved_frames.iter().filter(|&&m| m).count()
 }
 
+/// One group per frame, for [`refine_groups`]: each frame moves on its own.
+pub fn single_frames(count: usize) -> Vec<Vec<usize>> {
+    (0..count).map(|k| vec![k]).collect()
+}
+
 /// What [`refine_window_poses`] moves as one.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Moves {
@@ -577,7 +569,7 @@ pub fn refine_window_poses(
         return 0;
     };
     let groups: Vec<Vec<usize>> = match moves {
-        Moves::Frames => (0..poses.len()).map(|k| vec![k]).collect(),
+        Moves::Frames => single_frames(poses.len()),
         Moves::Timesteps => {
             let mut by_timestep: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
             for (k, frame) in cameras.frames.iter().enumerate() {
@@ -874,9 +866,10 @@ mod tests {
             // rounds they agree with each other about 0.1 m from the reference.
             rounds: 4,
         };
-        let moved = refine_poses(
+        let moved = refine_groups(
             &mut poses,
             &views,
+            &single_frames(4),
             0,
             search.translation_step * WALL_Z,
             &search,
@@ -906,7 +899,14 @@ mod tests {
             .enumerate()
             .map(|(k, c)| (k != 2).then(|| wall_view(*c)))
             .collect();
-        refine_poses(&mut poses, &views, 0, 1.2, &IMAGE_POSE_SEARCH);
+        refine_groups(
+            &mut poses,
+            &views,
+            &single_frames(4),
+            0,
+            1.2,
+            &IMAGE_POSE_SEARCH,
+        );
         assert_eq!(poses[2], guesses[2]);
         assert!((poses[1].translation.vector - truth[1]).norm() < 0.1);
         // Poses that already agree are not moved.
@@ -915,7 +915,14 @@ mod tests {
             .map(|c| Isometry3::from_parts(Translation3::from(*c), Default::default()))
             .collect();
         let all_views: Vec<Option<PhotoView>> = truth.iter().map(|c| Some(wall_view(*c))).collect();
-        refine_poses(&mut exact, &all_views, 0, 1.2, &IMAGE_POSE_SEARCH);
+        refine_groups(
+            &mut exact,
+            &all_views,
+            &single_frames(4),
+            0,
+            1.2,
+            &IMAGE_POSE_SEARCH,
+        );
         for (pose, c) in exact.iter().zip(&truth) {
             assert!((pose.translation.vector - c).norm() < 0.05, "{pose:?}");
         }
