@@ -965,6 +965,47 @@ impl RunState {
         self.refined_frames += moved as u64;
     }
 
+    /// The rig estimated by channel from the model's poses
+    /// (`estimated_rig::fuse_estimated_rig`), then only its trajectory
+    /// searched by the images, from each of `photometric::TRAJECTORY_STARTS`
+    /// times the ego gain; the searched poses whose images agree best are
+    /// kept. Returns how many frames the rig placed; 0 leaves the window as
+    /// it was (one channel or one timestep).
+    fn search_estimated_rig(&mut self, cameras: &mut WindowCameras, window: &RigWindow) -> usize {
+        // Scored through the model's own depth, the same for every start.
+        let views = photometric::window_views(cameras, window);
+        let mut best: Option<(f64, WindowCameras, usize, usize)> = None;
+        for start in photometric::TRAJECTORY_STARTS {
+            let mut trial = cameras.clone();
+            let placed = estimated_rig::fuse_estimated_rig(
+                &mut trial.frames,
+                self.ego_gain.estimated * start,
+            );
+            if placed == 0 {
+                return 0;
+            }
+            let moved = photometric::refine_window_poses(
+                &mut trial,
+                window,
+                &photometric::IMAGE_POSE_SEARCH,
+                photometric::Moves::Timesteps,
+            );
+            let poses: Vec<Isometry3<f64>> = trial.frames.iter().map(|f| f.ref_from_cam).collect();
+            let agreement =
+                photometric::mean_agreement(&poses, &views).unwrap_or(f64::NEG_INFINITY);
+            if best.as_ref().is_none_or(|(b, ..)| agreement > *b) {
+                best = Some((agreement, trial, placed, moved));
+            }
+        }
+        let Some((_, searched, placed, moved)) = best else {
+            return 0;
+        };
+        *cameras = searched;
+        self.refined_windows += 1;
+        self.refined_frames += moved as u64;
+        placed
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn run_window(
         &mut self,
@@ -1008,6 +1049,7 @@ impl RunState {
         times.refine_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         let mut estimated_frames = 0;
+        let mut search_estimated_rig = false;
         if self.rigid_rig != RigidRig::Off {
             // The model shrinks the ego motion by how many cameras the window has.
             let window_cameras: BTreeSet<usize> = window.frames.iter().map(|f| f.camera).collect();
@@ -1026,25 +1068,27 @@ impl RunState {
             self.rig_fused_frames += fused.frames as u64;
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);
-            if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
+            if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated && !refine_rig_trajectory
+            {
                 estimated_frames =
                     estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated);
-                self.estimated_rig_frames += estimated_frames as u64;
             }
+            search_estimated_rig = fused.frames == 0 && refine_rig_trajectory;
         }
         times.decode_s += clock.elapsed().as_secs_f64();
         if refine_rig_trajectory {
             let clock = Instant::now();
+            if search_estimated_rig {
+                estimated_frames = self.search_estimated_rig(&mut cameras, window);
+            }
             // A window the rig could not be estimated in (one channel, one timestep)
             // is refined frame by frame.
-            let moves = if estimated_frames > 0 {
-                photometric::Moves::Timesteps
-            } else {
-                photometric::Moves::Frames
-            };
-            self.refine(&mut cameras, window, moves);
+            if estimated_frames == 0 {
+                self.refine(&mut cameras, window, photometric::Moves::Frames);
+            }
             times.refine_s += clock.elapsed().as_secs_f64();
         }
+        self.estimated_rig_frames += estimated_frames as u64;
         self.assumed_intrinsics += cameras.assumed_intrinsics;
         for failure in &cameras.failures {
             self.failures += 1;

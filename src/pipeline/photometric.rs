@@ -358,6 +358,15 @@ pub const IMAGE_POSE_SEARCH: PoseSearch = PoseSearch {
     rounds: 3,
 };
 
+/// Where the search of a rig's trajectory starts after the rig is estimated
+/// (`process --metadata none`): the trajectory at these multiples of the
+/// ego gain's length, each searched; the result whose images agree best
+/// ([`mean_agreement`] through the model's own depth) is kept. One start
+/// sometimes settled on a trajectory 2.8x too short; chosen on the
+/// validation logs (docs/design-notes.md, "Metadata-free poses from the
+/// images").
+pub const TRAJECTORY_STARTS: [f64; 3] = [1.0, 0.5, 2.0];
+
 /// Pairs of each frame of `group` with every frame outside it, both ways,
 /// that score at the current poses: (member, other frame, whether the
 /// member is carried into the other, pixels compared). Pairs inside the
@@ -535,18 +544,7 @@ pub fn refine_window_poses(
     search: &PoseSearch,
     moves: Moves,
 ) -> usize {
-    let views: Vec<Option<PhotoView>> = cameras
-        .frames
-        .iter()
-        .map(|decoded| {
-            let frame = window_frame(window, decoded)?;
-            PhotoView::new(
-                frame,
-                decoded,
-                frame.letterbox.intrinsics_to_model(&decoded.intrinsics),
-            )
-        })
-        .collect();
+    let views = window_views(cameras, window);
     let mut depths: Vec<f64> = cameras
         .frames
         .iter()
@@ -590,6 +588,46 @@ pub fn refine_window_poses(
         frame.ref_from_cam = pose;
     }
     moved
+}
+
+/// Each decoded frame's view as it is now (None where its image is not in
+/// `window` or its sizes disagree).
+pub fn window_views(cameras: &WindowCameras, window: &RigWindow) -> Vec<Option<PhotoView>> {
+    cameras
+        .frames
+        .iter()
+        .map(|decoded| {
+            let frame = window_frame(window, decoded)?;
+            PhotoView::new(
+                frame,
+                decoded,
+                frame.letterbox.intrinsics_to_model(&decoded.intrinsics),
+            )
+        })
+        .collect()
+}
+
+/// Mean correlation, by compared pixels, of every ordered pair of `views`
+/// posed at `poses` that overlap; None where no pair does.
+pub fn mean_agreement(poses: &[Isometry3<f64>], views: &[Option<PhotoView>]) -> Option<f64> {
+    let pairs: Vec<(usize, usize)> = (0..poses.len())
+        .flat_map(|a| {
+            (0..poses.len())
+                .filter(move |&b| b != a)
+                .map(move |b| (a, b))
+        })
+        .collect();
+    let (sum, pixels) = pairs
+        .par_iter()
+        .filter_map(|&(a, b)| {
+            let (Some(Some(view_a)), Some(Some(view_b))) = (views.get(a), views.get(b)) else {
+                return None;
+            };
+            let score = pair_score(view_a, &poses[a], view_b, &poses[b])?;
+            Some((score.correlation * score.pixels as f64, score.pixels as f64))
+        })
+        .reduce(|| (0.0, 0.0), |x, y| (x.0 + y.0, x.1 + y.1));
+    (pixels > 0.0).then(|| sum / pixels)
 }
 
 /// Least photometric dissimilarity this far below both ends of the curve
@@ -979,6 +1017,31 @@ mod tests {
             (shape - (truth[3] - truth[2])).norm() < 1e-12,
             "the group kept its shape: {shape:?}"
         );
+    }
+
+    #[test]
+    fn views_posed_where_they_were_taken_agree_best() {
+        let truth = [
+            Vector3::new(0.0, 0.0, 0.0),
+            Vector3::new(0.5, 0.0, 0.0),
+            Vector3::new(1.0, 0.2, 0.0),
+        ];
+        let views: Vec<Option<PhotoView>> = truth.iter().map(|c| Some(wall_view(*c))).collect();
+        let posed = |scale: f64| -> Vec<Isometry3<f64>> {
+            truth
+                .iter()
+                .map(|c| Isometry3::from_parts(Translation3::from(c * scale), Default::default()))
+                .collect()
+        };
+        let at_truth = mean_agreement(&posed(1.0), &views).expect("the views overlap");
+        let short = mean_agreement(&posed(0.3), &views).expect("the views overlap");
+        let long = mean_agreement(&posed(2.0), &views).expect("the views overlap");
+        assert!(at_truth > 0.9, "{at_truth}");
+        assert!(
+            at_truth > short && at_truth > long,
+            "{at_truth} {short} {long}"
+        );
+        assert_eq!(mean_agreement(&posed(1.0), &[None, None, None]), None);
     }
 
     #[test]
