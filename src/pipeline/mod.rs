@@ -101,9 +101,10 @@ pub enum PoseRefinement {
     /// every other frame's through the model's depth; the model's
     /// rotations stay. With a rig estimated by channel
     /// (`RigidRig::Estimated`, `--metadata none`) each timestep's rig moves
-    /// as one after the rig is estimated; otherwise each frame moves on its
+    /// as one after the rig is estimated, from three starts
+    /// (`photometric::TRAJECTORY_STARTS`); otherwise each frame moves on its
     /// own. Held out it lifts the written metadata-free poses from 22.9 to
-    /// 46.0 mAA@30 (docs/design-notes.md, "Metadata-free poses from the
+    /// 50.6 mAA@30 (docs/design-notes.md, "Metadata-free poses from the
     /// images").
     #[default]
     Images,

@@ -361,10 +361,10 @@ pub const IMAGE_POSE_SEARCH: PoseSearch = PoseSearch {
 /// Where the search of a rig's trajectory starts after the rig is estimated
 /// (`process --metadata none`): the trajectory at these multiples of the
 /// ego gain's length, each searched; the result whose images agree best
-/// ([`mean_agreement`] through the model's own depth) is kept. One start
-/// sometimes settled on a trajectory 2.8x too short; chosen on the
-/// validation logs (docs/design-notes.md, "Metadata-free poses from the
-/// images").
+/// ([`mean_agreement`] through the model's own depth) is kept. With one
+/// start, a held-out window's search settled on a trajectory 2.8x too
+/// short. Chosen on the validation logs (docs/design-notes.md,
+/// "Metadata-free poses from the images").
 pub const TRAJECTORY_STARTS: [f64; 3] = [1.0, 0.5, 2.0];
 
 /// Pairs of each frame of `group` with every frame outside it, both ways,
