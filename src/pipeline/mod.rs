@@ -1050,7 +1050,7 @@ impl RunState {
         times.refine_s += clock.elapsed().as_secs_f64();
         let clock = Instant::now();
         let mut estimated_frames = 0;
-        let mut search_estimated_rig = false;
+        let mut rig_to_search = false;
         if self.rigid_rig != RigidRig::Off {
             // The model shrinks the ego motion by how many cameras the window has.
             let window_cameras: BTreeSet<usize> = window.frames.iter().map(|f| f.camera).collect();
@@ -1074,12 +1074,12 @@ impl RunState {
                 estimated_frames =
                     estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated);
             }
-            search_estimated_rig = fused.frames == 0 && refine_rig_trajectory;
+            rig_to_search = fused.frames == 0 && refine_rig_trajectory;
         }
         times.decode_s += clock.elapsed().as_secs_f64();
         if refine_rig_trajectory {
             let clock = Instant::now();
-            if search_estimated_rig {
+            if rig_to_search {
                 estimated_frames = self.search_estimated_rig(&mut cameras, window);
             }
             // A window the rig could not be estimated in (one channel, one timestep)
