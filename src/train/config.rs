@@ -26,6 +26,10 @@ pub struct LossWeights {
     pub alpha: f64,
     /// β: weight of the camera centre term in each raymap loss.
     pub beta: f64,
+    /// γ: weight of the pose head's pairwise centre-direction term (not in the paper; 0
+    /// switches it off, and configs written before it existed read as 0).
+    #[serde(default)]
+    pub gamma: f64,
 }
 
 impl Default for LossWeights {
@@ -36,6 +40,7 @@ impl Default for LossWeights {
             lambda_rig: 1.0,
             alpha: 0.2,
             beta: 1.0,
+            gamma: 0.0,
         }
     }
 }
