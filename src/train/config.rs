@@ -27,7 +27,8 @@ pub struct LossWeights {
     /// β: weight of the camera centre term in each raymap loss.
     pub beta: f64,
     /// γ: weight of the pose head's pairwise centre-direction term (not in the paper; 0
-    /// switches it off, and configs written before it existed read as 0).
+    /// switches it off, and configs written before it existed read as 0). Tried at 1 on the
+    /// metadata-free model and not adopted (its card, "The seventh run").
     #[serde(default)]
     pub gamma: f64,
 }
