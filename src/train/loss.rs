@@ -261,8 +261,8 @@ mod tests {
             .expect("loss")
     }
 
-    // A rig of two cameras 0.1 apart driving 1.0 forward over three timesteps; the third
-    // frame coincides with the second in truth, so that pair is left out.
+    // Two cameras 0.1 apart, then two frames 1.0 ahead of the first that coincide in
+    // truth, so the pair of the last two is left out.
     const TRUTH: [f32; 12] = [0.0, 0.0, 0.0, 0.1, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0];
 
     #[test]
