@@ -266,8 +266,20 @@ impl TrainConfig {
         if !(0.0..1.0).contains(&opt.beta1) || !(0.0..1.0).contains(&opt.beta2) || opt.eps <= 0.0 {
             return fail("AdamW needs 0 <= beta1, beta2 < 1 and eps > 0".into());
         }
-        if self.loss.alpha < 0.0 {
-            return fail("alpha must be non-negative".into());
+        let loss = &self.loss;
+        for (name, weight) in [
+            ("lambda_pose", loss.lambda_pose),
+            ("lambda_rig", loss.lambda_rig),
+            ("alpha", loss.alpha),
+            ("beta", loss.beta),
+            ("gamma", loss.gamma),
+        ] {
+            // A negative weight would train the model to make that term worse.
+            if !(weight.is_finite() && weight >= 0.0) {
+                return fail(format!(
+                    "loss weight {name} is {weight}: it must be a finite non-negative number"
+                ));
+            }
         }
         Ok(())
     }

@@ -564,6 +564,19 @@ fn synth_config_defaults_are_valid() {
         let err = bad.validate().expect_err("refused").to_string();
         assert!(err.contains("min_lr_ratio"), "{err}");
     }
+    for weight in [-1.0, f64::NAN, f64::INFINITY] {
+        let mut bad = config.clone();
+        bad.loss.gamma = weight;
+        let err = bad.validate().expect_err("refused").to_string();
+        assert!(err.contains("gamma"), "{err}");
+        let mut bad = config.clone();
+        bad.loss.alpha = weight;
+        let err = bad.validate().expect_err("refused").to_string();
+        assert!(err.contains("alpha"), "{err}");
+    }
+    let mut direction = config.clone();
+    direction.loss.gamma = 1.0;
+    direction.validate().expect("a positive gamma is accepted");
 }
 
 /// Step-time breakdown of the small preset at 8 frames; run in release:
