@@ -617,17 +617,16 @@ pub fn mean_agreement(poses: &[Isometry3<f64>], views: &[Option<PhotoView>]) -> 
                 .map(move |b| (a, b))
         })
         .collect();
-    let (sum, pixels) = pairs
+    let scores: Vec<PairScore> = pairs
         .par_iter()
         .filter_map(|&(a, b)| {
             let (Some(Some(view_a)), Some(Some(view_b))) = (views.get(a), views.get(b)) else {
                 return None;
             };
-            let score = pair_score(view_a, &poses[a], view_b, &poses[b])?;
-            Some((score.correlation * score.pixels as f64, score.pixels as f64))
+            pair_score(view_a, &poses[a], view_b, &poses[b])
         })
-        .reduce(|| (0.0, 0.0), |x, y| (x.0 + y.0, x.1 + y.1));
-    (pixels > 0.0).then(|| sum / pixels)
+        .collect();
+    mean_dissimilarity(scores).map(|dissimilarity| 1.0 - dissimilarity)
 }
 
 /// Least photometric dissimilarity this far below both ends of the curve
