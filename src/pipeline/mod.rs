@@ -1069,12 +1069,17 @@ impl RunState {
             self.rig_fused_frames += fused.frames as u64;
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);
-            if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated && !refine_rig_trajectory
-            {
-                estimated_frames =
-                    estimated_rig::fuse_estimated_rig(&mut cameras.frames, self.ego_gain.estimated);
+            if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
+                if refine_rig_trajectory {
+                    // fused and searched below, from each trajectory start
+                    rig_to_search = true;
+                } else {
+                    estimated_frames = estimated_rig::fuse_estimated_rig(
+                        &mut cameras.frames,
+                        self.ego_gain.estimated,
+                    );
+                }
             }
-            rig_to_search = fused.frames == 0 && refine_rig_trajectory;
         }
         times.decode_s += clock.elapsed().as_secs_f64();
         if refine_rig_trajectory {
