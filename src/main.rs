@@ -51,14 +51,16 @@ impl From<EgoLengthArg> for rig3r::pipeline::EgoLength {
     }
 }
 
-/// Whether metadata-free windows' poses are refined by their images.
+/// Whether poses are refined by their images.
 #[derive(Clone, Copy, ValueEnum)]
 enum PoseRefinementArg {
     /// The model's poses as they are
     Off,
     /// Moved to where the images agree best with the window's other frames through the model's
-    /// depth (windows the model saw without metadata only; rotations stay): with a rig estimated
-    /// by channel (`--metadata none`) each timestep's rig as one, else each frame's centre
+    /// depth. Windows the model saw without metadata: with a rig estimated by channel
+    /// (`--metadata none`) each timestep's rig as one, else each frame's centre (rotations
+    /// stay). Calibrated windows with a base frame: the fused rig turned about the vertical at
+    /// one yaw rate per window
     Images,
 }
 
@@ -178,8 +180,9 @@ enum Command {
         /// model's).
         #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
-        /// Whether the poses of windows the model saw without metadata (`--metadata none`, a
-        /// first discovery pass) are refined by their images.
+        /// Whether poses are refined by their images: the trajectory of windows the model saw
+        /// without metadata (`--metadata none`, a first discovery pass), and the turn of
+        /// calibrated rigs.
         #[arg(long, value_enum, default_value = "images")]
         pose_refinement: PoseRefinementArg,
         /// With --ego-length ground: height of the road in the log's base frame, metres (0: the
@@ -236,8 +239,9 @@ enum Command {
         /// model's).
         #[arg(long, value_enum, default_value = "gain")]
         ego_length: EgoLengthArg,
-        /// Whether the poses of windows the model saw without metadata (`--metadata none`, a
-        /// first discovery pass) are refined by their images.
+        /// Whether poses are refined by their images: the trajectory of windows the model saw
+        /// without metadata (`--metadata none`, a first discovery pass), and the turn of
+        /// calibrated rigs (the Calib rows).
         #[arg(long, value_enum, default_value = "images")]
         pose_refinement: PoseRefinementArg,
         /// Print JSON for machines.
@@ -856,6 +860,12 @@ fn run(cli: Cli) -> Result<()> {
                         run.ground_scaled_windows
                     );
                 }
+            }
+            if let Some(median) = run.yaw_rate_median_deg_s {
+                println!(
+                    "rig turned by its images in {} calibrated window(s): median yaw rate {median:.1} deg/s",
+                    run.turned_windows
+                );
             }
             if run.refined_windows > 0 {
                 println!(

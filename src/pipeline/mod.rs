@@ -20,7 +20,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use nalgebra::Isometry3;
+use nalgebra::{Isometry3, Vector3};
 use serde::Serialize;
 
 use crate::discovery::{DiscoveredRig, DiscoveryConfig, RigDiscovery, WindowDiscovery};
@@ -80,7 +80,8 @@ pub struct ProcessOptions {
     /// `EgoLength::Ground`: 0 when the base frame is on the road
     /// (base_footprint), e.g. -0.3 for a base_link at the rear axle 0.3 m up.
     pub road_z_m: f64,
-    /// Whether metadata-free windows' poses are refined by their images.
+    /// Whether poses are refined by their images (metadata-free windows'
+    /// trajectories, calibrated rigs' turn).
     pub pose_refinement: PoseRefinement,
     /// Clustering of rig discovery (runs without rig metadata); a model's
     /// own comes from its directory ([`DiscoveryConfig::for_model_dir`]).
@@ -90,8 +91,9 @@ pub struct ProcessOptions {
     pub self_calibration: Option<SelfCalibration>,
 }
 
-/// Whether the poses of windows the model saw without metadata are moved to
-/// where the frames' images agree best (`photometric::refine_window_poses`).
+/// Whether poses are moved to where the frames' images agree best: those of
+/// windows the model saw without metadata (`photometric::refine_window_poses`)
+/// and the turn of a calibrated rig (`photometric::best_yaw_rate`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum PoseRefinement {
@@ -105,7 +107,10 @@ pub enum PoseRefinement {
     /// (`photometric::TRAJECTORY_STARTS`); otherwise each frame moves on its
     /// own. Held out it lifts the written metadata-free poses from 22.9 to
     /// 50.6 mAA@30 (docs/design-notes.md, "Metadata-free poses from the
-    /// images").
+    /// images"). A calibrated window whose base frame is known is turned
+    /// about the vertical at the yaw rate its images choose
+    /// (`rigid::fuse_rig_timesteps`): held out Calib 93.7 to 94.8
+    /// (docs/design-notes.md, "The rig's turn from the images").
     #[default]
     Images,
 }
@@ -219,6 +224,10 @@ pub struct ProcessReport {
     /// model's road lies at the calibrated camera height, and the median factor.
     pub ground_scaled_windows: usize,
     pub ground_depth_scale_median: Option<f64>,
+    /// Calibrated windows whose rig the images turned (`--pose-refinement
+    /// images`), and the median of their yaw rates' sizes (deg/s).
+    pub turned_windows: usize,
+    pub yaw_rate_median_deg_s: Option<f64>,
     /// Whether metadata-free windows' poses were refined by their images, in
     /// how many windows, and how many frames moved there.
     pub pose_refinement: PoseRefinement,
@@ -600,6 +609,7 @@ pub fn process_scanned_with_sink(
         road_from_base: Isometry3::translation(0.0, 0.0, -options.road_z_m),
         photometric_stretches: Vec::new(),
         ground_depth_scales: Vec::new(),
+        yaw_rates: Vec::new(),
         rig_fused_frames: 0,
         estimated_rig_frames: 0,
     };
@@ -741,6 +751,10 @@ pub fn process_scanned_with_sink(
         ground_scaled_windows: state.ground_depth_scales.len(),
         ground_depth_scale_median: crate::util::stats::median(
             state.ground_depth_scales.iter().copied(),
+        ),
+        turned_windows: state.yaw_rates.len(),
+        yaw_rate_median_deg_s: crate::util::stats::median(
+            state.yaw_rates.iter().map(|rate| rate.abs().to_degrees()),
         ),
         pose_refinement: options.pose_refinement,
         refined_windows: state.refined_windows,
@@ -892,6 +906,10 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             report.ground_scaled_windows.to_string(),
         ),
         (
+            "turned_windows".to_string(),
+            report.turned_windows.to_string(),
+        ),
+        (
             "pose_refinement".to_string(),
             match report.pose_refinement {
                 PoseRefinement::Off => "off",
@@ -942,6 +960,8 @@ struct RunState {
     photometric_stretches: Vec<f64>,
     /// Per window whose points the road scaled (`EgoLength::Ground`), the factor.
     ground_depth_scales: Vec<f64>,
+    /// Per calibrated window whose rig the images turned, the yaw rate (rad/s).
+    yaw_rates: Vec<f64>,
     /// Frames placed from a fused rig pose.
     rig_fused_frames: u64,
     /// Frames placed from an estimated rig (no calibration).
@@ -1065,10 +1085,17 @@ impl RunState {
                         PhotoDepth::Ground(self.road_from_base * base_from_ref)
                     }),
                 },
+                // The turn needs the model's depth and the vehicle's vertical.
+                base_from_ref
+                    .filter(|_| {
+                        self.pose_refinement == PoseRefinement::Images && predictor.predicts_depth()
+                    })
+                    .map(|base_from_ref| base_from_ref.rotation.inverse() * Vector3::z()),
             );
             self.rig_fused_frames += fused.frames as u64;
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);
+            self.yaw_rates.extend(fused.yaw_rate);
             if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
                 if refine_rig_trajectory {
                     // fused and searched below, from each trajectory start

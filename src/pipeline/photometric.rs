@@ -629,6 +629,69 @@ pub fn mean_agreement(poses: &[Isometry3<f64>], views: &[Option<PhotoView>]) -> 
     mean_dissimilarity(scores).map(|dissimilarity| 1.0 - dissimilarity)
 }
 
+/// Fastest yaw (rad/s, either way) [`best_yaw_rate`] tries: 0.6 rad/s is
+/// 34 deg/s, a tight turn at town speed.
+pub const MAX_YAW_RATE: f64 = 0.6;
+
+/// Spacing (rad/s) of `best_yaw_rate`'s coarse grid; over a 2 s window one
+/// step turns the last timestep by 2.3 degrees, about 2.5 pixels of a 64-pixel
+/// frame with a 60 degree field of view.
+const YAW_RATE_COARSE_STEP: f64 = 0.04;
+
+/// Spacing of the fine grid around the coarse minimum.
+const YAW_RATE_FINE_STEP: f64 = 0.01;
+
+/// The yaw rate (rad/s) whose poses (`poses_at(rate)`) make frames of
+/// different timesteps agree best in the images: a coarse grid over
+/// +-[`MAX_YAW_RATE`], a fine grid around its minimum, then the vertex of
+/// the parabola through the fine minimum and its neighbours. None when a
+/// candidate cannot be scored, or the minimum is at the grid's end (a turn
+/// faster than any tried, or a curve that does not settle it).
+pub fn best_yaw_rate(
+    poses_at: impl Fn(f64) -> PosedFrames + Sync,
+    views: &[Option<PhotoView>],
+) -> Option<f64> {
+    let score = |rates: &[f64]| -> Option<Vec<f64>> {
+        rates
+            .par_iter()
+            .map(|&rate| window_dissimilarity(&poses_at(rate), views))
+            .collect()
+    };
+    let steps = (MAX_YAW_RATE / YAW_RATE_COARSE_STEP).round() as i32;
+    let coarse: Vec<f64> = (-steps..=steps)
+        .map(|k| k as f64 * YAW_RATE_COARSE_STEP)
+        .collect();
+    let coarse_costs = score(&coarse)?;
+    let k = lowest(&coarse_costs)?;
+    if k == 0 || k + 1 == coarse.len() {
+        return None;
+    }
+    let span = (YAW_RATE_COARSE_STEP / YAW_RATE_FINE_STEP).round() as i32;
+    let fine: Vec<f64> = (-span..=span)
+        .map(|j| coarse[k] + j as f64 * YAW_RATE_FINE_STEP)
+        .collect();
+    let fine_costs = score(&fine)?;
+    let j = lowest(&fine_costs)?;
+    if j == 0 || j + 1 == fine.len() {
+        return Some(fine[j]);
+    }
+    let (left, middle, right) = (fine_costs[j - 1], fine_costs[j], fine_costs[j + 1]);
+    let curvature = left - 2.0 * middle + right;
+    let offset = if curvature > 0.0 {
+        (0.5 * (left - right) / curvature).clamp(-1.0, 1.0)
+    } else {
+        0.0
+    };
+    let rate = fine[j] + offset * YAW_RATE_FINE_STEP;
+    tracing::debug!("photometric yaw rate {rate:.4} rad/s");
+    Some(rate)
+}
+
+/// Index of the smallest of `values` (None when empty).
+fn lowest(values: &[f64]) -> Option<usize> {
+    (0..values.len()).min_by(|&a, &b| values[a].total_cmp(&values[b]))
+}
+
 /// Least photometric dissimilarity this far below both ends of the curve
 /// counts as a minimum; a flatter curve (a trajectory that barely moves, so
 /// stretching it changes nothing) leaves the stretch to the ego gain.
@@ -687,14 +750,22 @@ mod tests {
 
     /// A camera at `centre` (no rotation) looking at the wall z = WALL_Z.
     fn wall_view(centre: Vector3<f64>) -> PhotoView {
+        posed_wall_view(&Isometry3::translation(centre.x, centre.y, centre.z))
+    }
+
+    /// A camera at `world_from_cam` looking at the wall z = WALL_Z.
+    fn posed_wall_view(world_from_cam: &Isometry3<f64>) -> PhotoView {
         let k = intrinsics();
+        let centre = world_from_cam.translation.vector;
         let mut grey = Vec::with_capacity(SIZE * SIZE);
         let mut points = Vec::new();
         for v in 0..SIZE {
             for u in 0..SIZE {
                 let ray = k.ray_at(u as f64 + 0.5, v as f64 + 0.5);
-                let local = ray * ((WALL_Z - centre.z) / ray.z);
-                let world = centre + local;
+                let world_ray = world_from_cam.rotation * ray;
+                let world = centre + world_ray * ((WALL_Z - centre.z) / world_ray.z);
+                let local = world_from_cam.inverse() * Point3::from(world);
+                let local = local.coords;
                 let level = texture(world.x, world.y);
                 grey.push(level);
                 if u % POINT_STRIDE == 0 && v % POINT_STRIDE == 0 {
@@ -733,6 +804,57 @@ mod tests {
                 .collect()
         };
         best_stretch(poses_at, &views, 1.0)
+    }
+
+    /// Frames 1.2 m apart along the wall, one per timestep 0.5 s apart,
+    /// truly turning about the vertical (camera -y) at `true_rate` rad/s; the
+    /// "model" poses them at the right centres without a turn.
+    fn yaw_rate_for(true_rate: f64) -> Option<f64> {
+        let up = -Vector3::y();
+        let at = |k: usize, rate: f64| {
+            Isometry3::from_parts(
+                Translation3::new(1.2 * k as f64, 0.0, 0.0),
+                UnitQuaternion::from_scaled_axis(up * (rate * 0.5 * k as f64)),
+            )
+        };
+        let views: Vec<Option<PhotoView>> = (0..4)
+            .map(|k| Some(posed_wall_view(&at(k, true_rate))))
+            .collect();
+        best_yaw_rate(|rate| (0..4).map(|k| (k, k, at(k, rate))).collect(), &views)
+    }
+
+    #[test]
+    fn a_turn_the_model_missed_is_found_in_the_images() {
+        for true_rate in [0.2, -0.35] {
+            let rate = yaw_rate_for(true_rate).expect("a clear minimum");
+            assert!((rate - true_rate).abs() < 0.01, "{true_rate}: {rate}");
+        }
+        let rate = yaw_rate_for(0.0).expect("a clear minimum");
+        assert!(rate.abs() < 0.01, "straight: {rate}");
+    }
+
+    #[test]
+    fn a_turn_is_not_searched_where_no_pair_scores() {
+        // Untextured frames: no pair has a correlation, so no rate is chosen.
+        let flat = |x: f64| {
+            let mut view = wall_view(Vector3::new(x, 0.0, 0.0));
+            view.grey.iter_mut().for_each(|g| *g = 0.5);
+            view.points.iter_mut().for_each(|p| p.1 = 0.5);
+            Some(view)
+        };
+        let views = vec![flat(0.0), flat(1.0)];
+        let poses_at = |rate: f64| -> PosedFrames {
+            (0..2)
+                .map(|k| {
+                    let pose = Isometry3::from_parts(
+                        Translation3::new(k as f64, 0.0, 0.0),
+                        UnitQuaternion::from_scaled_axis(Vector3::y() * rate * k as f64),
+                    );
+                    (k, k, pose)
+                })
+                .collect()
+        };
+        assert_eq!(best_yaw_rate(poses_at, &views), None);
     }
 
     #[test]

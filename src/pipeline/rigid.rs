@@ -17,7 +17,7 @@ use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
 use super::photometric::{
-    best_stretch, window_frame, PhotoView, PosedFrames, GROUND_CAMERA_HEIGHT_M,
+    best_stretch, best_yaw_rate, window_frame, PhotoView, PosedFrames, GROUND_CAMERA_HEIGHT_M,
 };
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
@@ -32,11 +32,18 @@ use super::photometric::{
 /// model was given with the rig); else, or where the images do not settle
 /// it, by `ego_gain`, a model's measured shrink of the ego motion
 /// (`EgoGain`; 1 leaves it).
+///
+/// With `turn_up` (the window frame's vertical), the fused rig is first
+/// turned about it at the yaw rate whose images agree best through the
+/// model's depth (`photometric::best_yaw_rate`): the small models' rigs
+/// barely turn between timesteps, on a curve too (docs/design-notes.md,
+/// "The rig's turn from the images").
 pub fn fuse_rig_timesteps(
     cameras: &mut WindowCameras,
     window: &RigWindow,
     ego_gain: f64,
     photometric: Option<PhotoDepth>,
+    turn_up: Option<Vector3<f64>>,
 ) -> Placement {
     if !cameras.metric {
         return Placement::default();
@@ -66,6 +73,18 @@ pub fn fuse_rig_timesteps(
             })
             .collect()
     });
+    // Rotations do not depend on depth, so the model's own depth serves the turn
+    // whatever sets the length.
+    let turn_views: Option<Vec<Option<PhotoView>>> = turn_up.map(|_| {
+        cameras
+            .frames
+            .iter()
+            .map(|decoded| {
+                let frame = window_frame(window, decoded)?;
+                PhotoView::new(frame, decoded, frame.model_intrinsics.clone()?)
+            })
+            .collect()
+    });
     // The road's depth sets the trajectory's length; the model's points are
     // scaled so that its own road lies there too.
     let depth_scale = match photometric {
@@ -86,7 +105,13 @@ pub fn fuse_rig_timesteps(
     };
     Placement {
         depth_scale,
-        ..place_from_rig(&mut cameras.frames, &mounting, ego_gain, views.as_deref())
+        ..place_from_rig(
+            &mut cameras.frames,
+            &mounting,
+            ego_gain,
+            views.as_deref(),
+            turn_up.zip(turn_views.as_deref()),
+        )
     }
 }
 
@@ -187,6 +212,7 @@ fn place_from_rig(
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
     ego_gain: f64,
     views: Option<&[Option<PhotoView>]>,
+    turn: Option<(Vector3<f64>, &[Option<PhotoView>])>,
 ) -> Placement {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
     let mut timesteps: BTreeMap<usize, Vec<(usize, Isometry3<f64>)>> = BTreeMap::new();
@@ -269,11 +295,30 @@ fn place_from_rig(
     }
     // The reference frame (the window's first) keeps its place: the pointmap
     // is predicted in its frame.
-    let anchor = groups
+    let anchor_group = groups
         .iter()
-        .find(|g| g.members.iter().any(|(index, _)| *index == 0))
-        .or(groups.first())
-        .map(|g| g.position);
+        .position(|g| g.members.iter().any(|(index, _)| *index == 0))
+        .unwrap_or(0);
+    let anchor = groups.get(anchor_group).map(|g| g.position);
+    // The turn is searched at the gain's length: where the images then choose
+    // the length, they do so on the turned trajectory.
+    let yaw_rate = match (turn, anchor) {
+        (Some((up, turn_views)), Some(anchor)) if groups.len() > 1 => best_yaw_rate(
+            |rate| {
+                stretched_poses(
+                    &turned_groups(&groups, anchor_group, &up, rate),
+                    anchor,
+                    ego_gain,
+                )
+            },
+            turn_views,
+        )
+        .map(|rate| (up, rate)),
+        _ => None,
+    };
+    if let Some((up, rate)) = yaw_rate {
+        groups = turned_groups(&groups, anchor_group, &up, rate);
+    }
     let photometric = match (views, anchor) {
         (Some(views), Some(anchor)) if groups.len() > 1 => best_stretch(
             |stretch| stretched_poses(&groups, anchor, stretch),
@@ -294,6 +339,7 @@ fn place_from_rig(
         frames: poses.len(),
         photometric_stretch: photometric,
         depth_scale: None,
+        yaw_rate: yaw_rate.map(|(_, rate)| rate),
     }
 }
 
@@ -308,6 +354,45 @@ pub struct Placement {
     /// With the road's depth (`PhotoDepth::Ground`): the factor the points
     /// were scaled by ([`ground_depth_scale`]).
     pub depth_scale: Option<f64>,
+    /// The yaw rate (rad/s) the rig was turned at, where the images chose one.
+    pub yaw_rate: Option<f64>,
+}
+
+/// `groups` turned about `up` (the window frame's vertical) at `rate` rad/s
+/// from the time of `groups[anchor]`, which stays: each timestep's rig
+/// turns about its own position by `rate` times its time from the anchor,
+/// its velocity with it, and each step between neighbouring timesteps by
+/// the turn at its middle, so that the motion keeps its direction in the
+/// rig (a car moves along its heading).
+fn turned_groups(
+    groups: &[RigTimestep],
+    anchor: usize,
+    up: &Vector3<f64>,
+    rate: f64,
+) -> Vec<RigTimestep> {
+    let Some(t0) = groups.get(anchor).map(|g| g.time) else {
+        return groups.to_vec();
+    };
+    let turn = |t: f64| UnitQuaternion::from_scaled_axis(up * (rate * (t - t0)));
+    let mut turned = groups.to_vec();
+    for k in anchor + 1..groups.len() {
+        let step = groups[k].position - groups[k - 1].position;
+        turned[k].position =
+            turned[k - 1].position + turn(0.5 * (groups[k].time + groups[k - 1].time)) * step;
+    }
+    for k in (0..anchor).rev() {
+        let step = groups[k + 1].position - groups[k].position;
+        turned[k].position =
+            turned[k + 1].position - turn(0.5 * (groups[k].time + groups[k + 1].time)) * step;
+    }
+    for group in &mut turned {
+        let rotation = turn(group.time);
+        group.rotation = rotation * group.rotation;
+        group.velocity = rotation * group.velocity;
+        // omega is in the rig's frame; the turn adds the rate about the vertical.
+        group.omega += group.rotation.inverse() * (up * rate);
+    }
+    turned
 }
 
 /// Gives a frame a new pose. The pointmap is predicted in the window's
@@ -368,6 +453,7 @@ pub(super) fn derivative_weights(times: &[f64], at: f64) -> Option<Vec<f64>> {
 /// One timestep's fused rig: members (frame index, rig_from_cam), their
 /// (time s, ref_from_rig) estimates, and the rig's rotation, mean time,
 /// position at that time, velocity and body-frame angular velocity.
+#[derive(Debug, Clone)]
 struct RigTimestep {
     members: Vec<(usize, Isometry3<f64>)>,
     estimates: Vec<(f64, Isometry3<f64>)>,
@@ -484,7 +570,10 @@ mod tests {
         // A camera without mounting keeps its own estimate.
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
-        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0, None).frames, 8);
+        assert_eq!(
+            place_from_rig(&mut frames, &mounting, 1.0, None, None).frames,
+            8
+        );
         assert_eq!(frames[8].ref_from_cam, loner);
         for f in &frames[..8] {
             let expected = ref_from_rig[f.timestep] * rig_from_cam[f.camera];
@@ -523,7 +612,10 @@ mod tests {
             }
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(place_from_rig(&mut frames, &mounting, 2.0, None).frames, 6);
+        assert_eq!(
+            place_from_rig(&mut frames, &mounting, 2.0, None, None).frames,
+            6
+        );
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
             (a.translation.vector - b.translation.vector).norm()
         };
@@ -565,8 +657,51 @@ mod tests {
             }
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0, None).frames, 12);
+        assert_eq!(
+            place_from_rig(&mut frames, &mounting, 1.0, None, None).frames,
+            12
+        );
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
+    }
+
+    #[test]
+    fn a_turned_trajectory_keeps_its_anchor_and_the_motion_along_the_rig() {
+        // Four timesteps 0.5 s apart driving along +x without turning; the
+        // anchor is the second. Turned at 0.3 rad/s about +z.
+        let groups: Vec<RigTimestep> = (0..4)
+            .map(|k| RigTimestep {
+                members: Vec::new(),
+                estimates: Vec::new(),
+                rotation: UnitQuaternion::identity(),
+                time: 0.5 * k as f64,
+                position: Vector3::new(5.0 * k as f64, 0.0, 0.0),
+                velocity: Vector3::new(10.0, 0.0, 0.0),
+                omega: Vector3::zeros(),
+            })
+            .collect();
+        let up = Vector3::z();
+        let turned = turned_groups(&groups, 1, &up, 0.3);
+        assert!((turned[1].position - groups[1].position).norm() < 1e-12);
+        assert!(turned[1].rotation.angle() < 1e-12);
+        for (k, group) in turned.iter().enumerate() {
+            let yaw = 0.3 * (group.time - 0.5);
+            let expected = UnitQuaternion::from_scaled_axis(up * yaw);
+            assert!(group.rotation.angle_to(&expected) < 1e-12, "timestep {k}");
+            // The velocity turns with the rig and the angular velocity gains the rate.
+            assert!((group.velocity - expected * Vector3::new(10.0, 0.0, 0.0)).norm() < 1e-9);
+            assert!((group.rotation * group.omega - up * 0.3).norm() < 1e-12);
+        }
+        for k in 1..4 {
+            // Each step keeps its length and points along the heading at its middle.
+            let step = turned[k].position - turned[k - 1].position;
+            let middle = 0.3 * (0.5 * (turned[k].time + turned[k - 1].time) - 0.5);
+            let heading = UnitQuaternion::from_scaled_axis(up * middle) * Vector3::x();
+            assert!((step - heading * 5.0).norm() < 1e-9, "step {k}: {step:?}");
+        }
+        // No turn leaves the trajectory as it was.
+        for (a, b) in turned_groups(&groups, 1, &up, 0.0).iter().zip(&groups) {
+            assert!((a.position - b.position).norm() < 1e-12);
+        }
     }
 
     #[test]
@@ -596,7 +731,10 @@ mod tests {
             ((0, 0), Isometry3::identity()),
             ((1, 0), Isometry3::identity()),
         ]);
-        assert_eq!(place_from_rig(&mut frames, &mounting, 1.0, None).frames, 0);
+        assert_eq!(
+            place_from_rig(&mut frames, &mounting, 1.0, None, None).frames,
+            0
+        );
         assert_eq!(frames[0].ref_from_cam, own);
     }
 }
