@@ -1096,6 +1096,9 @@ impl RunState {
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);
             self.yaw_rates.extend(fused.yaw_rate);
+            // The turn is a refinement by the images: its time leaves this stage's clock.
+            times.refine_s += fused.turn_s;
+            times.decode_s -= fused.turn_s;
             if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
                 if refine_rig_trajectory {
                     // fused and searched below, from each trajectory start

@@ -633,42 +633,50 @@ pub fn mean_agreement(poses: &[Isometry3<f64>], views: &[Option<PhotoView>]) -> 
 /// 34 deg/s, a tight turn at town speed.
 pub const MAX_YAW_RATE: f64 = 0.6;
 
-/// Spacing (rad/s) of `best_yaw_rate`'s coarse grid; over a 2 s window one
-/// step turns the last timestep by 2.3 degrees, about 2.5 pixels of a 64-pixel
-/// frame with a 60 degree field of view.
-const YAW_RATE_COARSE_STEP: f64 = 0.04;
+/// How far (radians) one step of `best_yaw_rate`'s coarse grid turns the
+/// window's last timestep from its first: 4.6 degrees, about 5 pixels of a
+/// 64-pixel frame with a 60 degree field of view. The images tell turns
+/// apart, not rates, so a window spanning less time gets a coarser grid of
+/// rates (2 s windows: 0.04 rad/s).
+const YAW_COARSE_TURN: f64 = 0.08;
 
-/// Spacing of the fine grid around the coarse minimum.
-const YAW_RATE_FINE_STEP: f64 = 0.01;
+/// The fine grid's step, as a fraction of the coarse one.
+const YAW_FINE_FRACTION: f64 = 0.25;
 
 /// The yaw rate (rad/s) whose poses (`poses_at(rate)`) make frames of
-/// different timesteps agree best in the images: a coarse grid over
-/// +-[`MAX_YAW_RATE`], a fine grid around its minimum, then the vertex of
-/// the parabola through the fine minimum and its neighbours. None when a
-/// candidate cannot be scored, or the minimum is at the grid's end (a turn
-/// faster than any tried, or a curve that does not settle it).
+/// different timesteps agree best in the images, for a window whose
+/// timesteps span `span_s` seconds: a coarse grid over +-[`MAX_YAW_RATE`],
+/// a fine grid around its minimum, then the vertex of the parabola through
+/// the fine minimum and its neighbours. None when a candidate cannot be
+/// scored, the span is not positive, or the minimum is at the grid's end (a
+/// turn faster than any tried, or a curve that does not settle it).
 pub fn best_yaw_rate(
     poses_at: impl Fn(f64) -> PosedFrames + Sync,
     views: &[Option<PhotoView>],
+    span_s: f64,
 ) -> Option<f64> {
+    // Also refuses NaN.
+    if span_s.is_nan() || span_s <= 0.0 {
+        return None;
+    }
     let score = |rates: &[f64]| -> Option<Vec<f64>> {
         rates
             .par_iter()
             .map(|&rate| window_dissimilarity(&poses_at(rate), views))
             .collect()
     };
-    let steps = (MAX_YAW_RATE / YAW_RATE_COARSE_STEP).round() as i32;
-    let coarse: Vec<f64> = (-steps..=steps)
-        .map(|k| k as f64 * YAW_RATE_COARSE_STEP)
-        .collect();
+    let coarse_step = YAW_COARSE_TURN / span_s;
+    let steps = (MAX_YAW_RATE / coarse_step).ceil().max(1.0) as i32;
+    let coarse: Vec<f64> = (-steps..=steps).map(|k| k as f64 * coarse_step).collect();
     let coarse_costs = score(&coarse)?;
     let k = lowest(&coarse_costs)?;
     if k == 0 || k + 1 == coarse.len() {
         return None;
     }
-    let span = (YAW_RATE_COARSE_STEP / YAW_RATE_FINE_STEP).round() as i32;
+    let fine_step = coarse_step * YAW_FINE_FRACTION;
+    let span = (1.0 / YAW_FINE_FRACTION).round() as i32;
     let fine: Vec<f64> = (-span..=span)
-        .map(|j| coarse[k] + j as f64 * YAW_RATE_FINE_STEP)
+        .map(|j| coarse[k] + j as f64 * fine_step)
         .collect();
     let fine_costs = score(&fine)?;
     let j = lowest(&fine_costs)?;
@@ -682,7 +690,7 @@ pub fn best_yaw_rate(
     } else {
         0.0
     };
-    let rate = fine[j] + offset * YAW_RATE_FINE_STEP;
+    let rate = fine[j] + offset * fine_step;
     tracing::debug!("photometric yaw rate {rate:.4} rad/s");
     Some(rate)
 }
@@ -820,7 +828,11 @@ mod tests {
         let views: Vec<Option<PhotoView>> = (0..4)
             .map(|k| Some(posed_wall_view(&at(k, true_rate))))
             .collect();
-        best_yaw_rate(|rate| (0..4).map(|k| (k, k, at(k, rate))).collect(), &views)
+        best_yaw_rate(
+            |rate| (0..4).map(|k| (k, k, at(k, rate))).collect(),
+            &views,
+            1.5,
+        )
     }
 
     #[test]
@@ -854,7 +866,13 @@ mod tests {
                 })
                 .collect()
         };
-        assert_eq!(best_yaw_rate(poses_at, &views), None);
+        assert_eq!(best_yaw_rate(poses_at, &views, 1.0), None);
+        // Nor where the window spans no time.
+        let textured = vec![
+            Some(wall_view(Vector3::zeros())),
+            Some(wall_view(Vector3::x())),
+        ];
+        assert_eq!(best_yaw_rate(poses_at, &textured, 0.0), None);
     }
 
     #[test]

@@ -302,6 +302,7 @@ fn place_from_rig(
     let anchor = groups.get(anchor_group).map(|g| g.position);
     // The turn is searched at the gain's length: where the images then choose
     // the length, they do so on the turned trajectory.
+    let turn_clock = std::time::Instant::now();
     let yaw_rate = match (turn, anchor) {
         (Some((up, turn_views)), Some(anchor)) if groups.len() > 1 => best_yaw_rate(
             |rate| {
@@ -312,6 +313,11 @@ fn place_from_rig(
                 )
             },
             turn_views,
+            groups
+                .iter()
+                .map(|g| g.time)
+                .fold(f64::NEG_INFINITY, f64::max)
+                - groups.iter().map(|g| g.time).fold(f64::INFINITY, f64::min),
         )
         .map(|rate| (up, rate)),
         _ => None,
@@ -319,6 +325,7 @@ fn place_from_rig(
     if let Some((up, rate)) = yaw_rate {
         groups = turned_groups(&groups, anchor_group, &up, rate);
     }
+    let turn_s = turn_clock.elapsed().as_secs_f64();
     let photometric = match (views, anchor) {
         (Some(views), Some(anchor)) if groups.len() > 1 => best_stretch(
             |stretch| stretched_poses(&groups, anchor, stretch),
@@ -340,6 +347,7 @@ fn place_from_rig(
         photometric_stretch: photometric,
         depth_scale: None,
         yaw_rate: yaw_rate.map(|(_, rate)| rate),
+        turn_s,
     }
 }
 
@@ -356,6 +364,9 @@ pub struct Placement {
     pub depth_scale: Option<f64>,
     /// The yaw rate (rad/s) the rig was turned at, where the images chose one.
     pub yaw_rate: Option<f64>,
+    /// Seconds the turn's search took (a refinement by the images, timed apart
+    /// from the fusion).
+    pub turn_s: f64,
 }
 
 /// `groups` turned about `up` (the window frame's vertical) at `rate` rad/s
