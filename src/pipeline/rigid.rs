@@ -54,37 +54,10 @@ pub fn fuse_rig_timesteps(
         .filter(|f| f.metadata.rig_raymap.is_some())
         .filter_map(|f| Some(((f.timestep, f.camera), f.ref_from_cam_rig?)))
         .collect();
-    // The calibration's intrinsics: the model was given them with the rig.
-    let views: Option<Vec<Option<PhotoView>>> = photometric.map(|depth| {
-        cameras
-            .frames
-            .iter()
-            .map(|decoded| {
-                let frame = window_frame(window, decoded)?;
-                let intrinsics = frame.model_intrinsics.clone()?;
-                match depth {
-                    PhotoDepth::Model => PhotoView::new(frame, decoded, intrinsics),
-                    PhotoDepth::Ground(road_from_ref) => PhotoView::on_ground(
-                        frame,
-                        intrinsics,
-                        &(road_from_ref * frame.ref_from_cam_rig?),
-                    ),
-                }
-            })
-            .collect()
-    });
+    let views = photometric.map(|depth| calibrated_views(cameras, window, depth));
     // Rotations do not depend on depth, so the model's own depth serves the turn
     // whatever sets the length.
-    let turn_views: Option<Vec<Option<PhotoView>>> = turn_up.map(|_| {
-        cameras
-            .frames
-            .iter()
-            .map(|decoded| {
-                let frame = window_frame(window, decoded)?;
-                PhotoView::new(frame, decoded, frame.model_intrinsics.clone()?)
-            })
-            .collect()
-    });
+    let turn_views = turn_up.map(|_| calibrated_views(cameras, window, PhotoDepth::Model));
     // The road's depth sets the trajectory's length; the model's points are
     // scaled so that its own road lies there too.
     let depth_scale = match photometric {
@@ -113,6 +86,32 @@ pub fn fuse_rig_timesteps(
             turn_up.zip(turn_views.as_deref()),
         )
     }
+}
+
+/// Each decoded frame's view for the photometric choices, with the
+/// calibration's intrinsics (the model was given them with the rig) and the
+/// depth `depth` says; None where the frame has no image or calibration.
+fn calibrated_views(
+    cameras: &WindowCameras,
+    window: &RigWindow,
+    depth: PhotoDepth,
+) -> Vec<Option<PhotoView>> {
+    cameras
+        .frames
+        .iter()
+        .map(|decoded| {
+            let frame = window_frame(window, decoded)?;
+            let intrinsics = frame.model_intrinsics.clone()?;
+            match depth {
+                PhotoDepth::Model => PhotoView::new(frame, decoded, intrinsics),
+                PhotoDepth::Ground(road_from_ref) => PhotoView::on_ground(
+                    frame,
+                    intrinsics,
+                    &(road_from_ref * frame.ref_from_cam_rig?),
+                ),
+            }
+        })
+        .collect()
 }
 
 /// Rays at least this far below the horizon (degrees) mostly end on the road
