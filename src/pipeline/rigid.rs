@@ -56,8 +56,11 @@ pub fn fuse_rig_timesteps(
         .collect();
     let views = photometric.map(|depth| calibrated_views(cameras, window, depth));
     // Rotations do not depend on depth, so the model's own depth serves the turn
-    // whatever sets the length.
-    let turn_views = turn_up.map(|_| calibrated_views(cameras, window, PhotoDepth::Model));
+    // whatever sets the length (the length's own views where they are the model's).
+    let length_views_are_the_models = matches!(photometric, Some(PhotoDepth::Model));
+    let turn_views = turn_up
+        .filter(|_| !length_views_are_the_models)
+        .map(|_| calibrated_views(cameras, window, PhotoDepth::Model));
     // The road's depth sets the trajectory's length; the model's points are
     // scaled so that its own road lies there too.
     let depth_scale = match photometric {
@@ -83,7 +86,7 @@ pub fn fuse_rig_timesteps(
             &mounting,
             ego_gain,
             views.as_deref(),
-            turn_up.zip(turn_views.as_deref()),
+            turn_up.zip(turn_views.as_deref().or(views.as_deref())),
         )
     }
 }
@@ -312,11 +315,8 @@ fn place_from_rig(
                 )
             },
             turn_views,
-            groups
-                .iter()
-                .map(|g| g.time)
-                .fold(f64::NEG_INFINITY, f64::max)
-                - groups.iter().map(|g| g.time).fold(f64::INFINITY, f64::min),
+            // groups are in timestep order
+            groups[groups.len() - 1].time - groups[0].time,
         )
         .map(|rate| (up, rate)),
         _ => None,
