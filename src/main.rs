@@ -30,14 +30,16 @@ enum Encoding {
 /// How long a calibrated window's fused trajectory is made.
 #[derive(Clone, Copy, ValueEnum)]
 enum EgoLengthArg {
-    /// The model's ego_gain.json, the same for every window (the better poses held out)
+    /// The model's ego_gain.json, the same for every window
     Gain,
     /// Per window, the stretch that makes its frames of different timesteps agree best in the
     /// images through the model's depth (trajectory and points agree: sharper clouds); the
     /// gain where the images do not settle it
     Images,
     /// As images, with the depth of a flat road at z = 0 of the log's base frame instead of the
-    /// model's (pixels looking down at the road only); needs a base frame on the road
+    /// model's (pixels looking down at the road only), then each step between timesteps its own
+    /// length from the road (the best poses); the gain where the log has no base frame or the
+    /// images do not settle it
     Ground,
 }
 
@@ -129,7 +131,7 @@ enum Command {
     },
     /// Run Rig3R over a drive log and write poses, pointmaps and the rig calibration as MCAP.
     #[command(
-        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none   # discover the rig; the model gets no calibration\n  rig3r process drive.mcap -o out.mcap --self-calibrate   # discover the rig, then run the model given it (the default without calibration)\n  rig3r process drive.mcap -o out.mcap --random-weights  # check the plumbing without a model\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n  rig3r process drive.mcap -o out.mcap --confidence 25%   # keep each frame's most confident 75% of points\n  rig3r process drive.mcap -o out.mcap --ego-length images   # trajectory length from the images: clouds agree better\n  rig3r process drive.mcap -o out.mcap --ego-length ground --road-z -0.3   # from the road, 0.3 m below base_link\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
+        after_help = "Examples:\n  rig3r process sample-logs/5cam-15s.mcap -o out.mcap --report report.json\n  rig3r process drive.mcap -o out.mcap --metadata none   # discover the rig; the model gets no calibration\n  rig3r process drive.mcap -o out.mcap --self-calibrate   # discover the rig, then run the model given it (the default without calibration)\n  rig3r process drive.mcap -o out.mcap --random-weights  # check the plumbing without a model\n  rig3r process drive.mcap -o out.mcap --model models/my-model\n  rig3r process drive.mcap -o out.mcap --confidence 25%   # keep each frame's most confident 75% of points\n  rig3r process drive.mcap -o out.mcap --road-z -0.3   # the road is 0.3 m below the log's base frame (a base_link 0.3 m up)\n  rig3r process drive.mcap -o out.mcap --ego-length gain   # trajectory length from the model's ego gain, not the road\n\nThe output holds every input channel unchanged plus /rig3r/ channels that Foxglove\nand Rerun play (`rerun out.mcap`)."
     )]
     Process {
         log: PathBuf,
@@ -178,15 +180,16 @@ enum Command {
         no_rigid_rig: bool,
         /// How long each calibrated window's fused rig trajectory is made (its direction is the
         /// model's).
-        #[arg(long, value_enum, default_value = "gain")]
+        #[arg(long, value_enum, default_value = "ground")]
         ego_length: EgoLengthArg,
         /// Whether poses are refined by their images: the trajectory of windows the model saw
         /// without metadata (`--metadata none`, a first discovery pass), and the turn of
         /// calibrated rigs.
         #[arg(long, value_enum, default_value = "images")]
         pose_refinement: PoseRefinementArg,
-        /// With --ego-length ground: height of the road in the log's base frame, metres (0: the
-        /// base frame is on the road, as base_footprint; -0.3 for a base_link 0.3 m up)
+        /// With --ego-length ground (the default): height of the road in the log's base frame,
+        /// metres (0: the base frame is on the road, as base_footprint; -0.3 for a base_link 0.3 m
+        /// up). A wrong height scales the trajectory by the cameras' true over assumed height
         #[arg(
             long,
             value_name = "M",
@@ -237,7 +240,7 @@ enum Command {
         discovery: Option<PathBuf>,
         /// How long each calibrated window's fused rig trajectory is made (its direction is the
         /// model's).
-        #[arg(long, value_enum, default_value = "gain")]
+        #[arg(long, value_enum, default_value = "ground")]
         ego_length: EgoLengthArg,
         /// Whether poses are refined by their images: the trajectory of windows the model saw
         /// without metadata (`--metadata none`, a first discovery pass), and the turn of
@@ -660,8 +663,6 @@ fn run(cli: Cli) -> Result<()> {
                 && explicit_model.is_none()
                 && !random_weights
                 && !ground_truth_raymaps
-                // The road needs the log's base frame: such a run stays one pass, and warns.
-                && options.ego_length != rig3r::pipeline::EgoLength::Ground
                 && without_rig_calibration(&scanned.reader.info);
             let two_pass = self_calibrate || auto_self_calibrate;
             // --discovery, else the model directory's discovery.json, else the defaults.
@@ -838,7 +839,8 @@ fn run(cli: Cli) -> Result<()> {
                     shares.join(", ")
                 );
             }
-            if run.ego_length != rig3r::pipeline::EgoLength::Gain {
+            // Only calibrated windows' lengths are chosen.
+            if run.ego_length != rig3r::pipeline::EgoLength::Gain && run.rig_fused_frames > 0 {
                 let through = if run.ego_length == rig3r::pipeline::EgoLength::Ground {
                     " of the road"
                 } else {
@@ -858,6 +860,12 @@ fn run(cli: Cli) -> Result<()> {
                     println!(
                         "points of {} window(s) scaled so the model's road lies at the calibrated camera heights: median factor {median:.2}",
                         run.ground_scaled_windows
+                    );
+                }
+                if run.road_steps > 0 {
+                    println!(
+                        "step lengths from the road: {} of {} step(s) between timesteps set by their images",
+                        run.road_steps_set, run.road_steps
                     );
                 }
             }

@@ -32,7 +32,11 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
     let dir = tempfile::tempdir().unwrap();
     let lane_change = held_out(dir.path(), RigPreset::Five, TrajectoryKind::LaneChange);
     let mono = held_out(dir.path(), RigPreset::Mono, TrajectoryKind::Curve);
-    let options = EvalOptions::new(vec![lane_change, mono], PredictorChoice::GroundTruth);
+    let mut options = EvalOptions::new(vec![lane_change, mono], PredictorChoice::GroundTruth);
+    // The evaluation itself, on exact raymaps: the gain's length (1 for the double)
+    // keeps them exact. The road's search moves them a little; that is scored below
+    // (`eval_from_the_road_...`).
+    options.ego_length = rig3r::pipeline::EgoLength::Gain;
     let report = evaluate(&options, |_| {}).unwrap();
     println!("{report}");
 
@@ -121,31 +125,33 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
 }
 
 #[test]
-fn eval_from_the_road_skips_the_discovered_row_and_scores_the_rest() {
-    // A discovered rig has no road frame, so `process` refuses --ego-length ground with
-    // it; eval leaves that row out, with a note, instead of failing the whole run.
+fn eval_from_the_road_scores_the_discovered_row_by_the_gain() {
+    // A discovered rig has no road frame: its windows keep the gain's length
+    // (and no turn), so the double's poses stay exact there. The log's own
+    // rig gets the road's search, which moves the exact poses a little where
+    // the scene is not all road: one step of this curve comes out at about
+    // half its length (97.6; 99.9 and more on the straighter logs).
     let dir = tempfile::tempdir().unwrap();
     let log = held_out(dir.path(), RigPreset::Five, TrajectoryKind::Curve);
-    let mut options = EvalOptions::new(vec![log], PredictorChoice::GroundTruth);
-    options.ego_length = rig3r::pipeline::EgoLength::Ground;
+    let options = EvalOptions::new(vec![log], PredictorChoice::GroundTruth);
+    assert_eq!(
+        options.ego_length,
+        rig3r::pipeline::EgoLength::Ground,
+        "the default"
+    );
     let report = evaluate(&options, |_| {}).unwrap();
     let calib = report
         .pose_row("all")
         .and_then(|r| r.metrics)
         .expect("Calib row");
-    assert!(calib.maa30 > 99.9, "{calib:?}");
+    assert!(calib.maa30 > 97.0 && calib.rra5 > 99.9, "{calib:?}");
+    let discovered = report
+        .pose_row("discovered")
+        .and_then(|r| r.metrics)
+        .expect("discovered row");
+    assert!(discovered.maa30 > 99.9, "{discovered:?}");
     assert!(
-        report
-            .pose_row("discovered")
-            .and_then(|r| r.metrics)
-            .is_none(),
-        "{report}"
-    );
-    assert!(
-        report
-            .notes
-            .iter()
-            .any(|n| n.contains("discovered: skipped") && n.contains("--ego-length ground")),
+        report.notes.iter().all(|n| !n.contains("skipped")),
         "{:?}",
         report.notes
     );

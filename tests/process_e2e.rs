@@ -10,7 +10,9 @@ use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use prost::Message as _;
 use rig3r::log::{interpolate_pose, LogReader};
 use rig3r::model::{ModelConfig, Rig3r};
-use rig3r::pipeline::{process, GroundTruthPredictor, ModelPredictor, ProcessOptions, RigidRig};
+use rig3r::pipeline::{
+    process, EgoLength, GroundTruthPredictor, ModelPredictor, ProcessOptions, RigidRig,
+};
 use rig3r::rig::{reference_camera, MetadataSelection};
 use rig3r::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
 
@@ -52,14 +54,14 @@ fn ground_truth_run(rig: RigPreset, trajectory: TrajectoryKind, seed: u64) {
     synthesize(&config, &input, |_, _| {}).unwrap();
     let info = LogReader::open(&input).unwrap().info;
     let mut predictor = GroundTruthPredictor::new(&info, ModelConfig::small()).unwrap();
-    let report = process(
-        &input,
-        &output,
-        &mut predictor,
-        &ProcessOptions::default(),
-        |_, _| {},
-    )
-    .unwrap();
+    // The pipeline's arithmetic on exact raymaps: the gain's length (1 for the
+    // double) keeps them exact. The default's search of the road's images moves
+    // them a little where the scene is not all road (tests/eval_e2e.rs).
+    let options = ProcessOptions {
+        ego_length: EgoLength::Gain,
+        ..Default::default()
+    };
+    let report = process(&input, &output, &mut predictor, &options, |_, _| {}).unwrap();
     let frames: u64 = info.cameras.iter().map(|c| c.frame_count).sum();
     assert_eq!(report.frames_posed, frames, "every frame gets a pose");
     assert!(

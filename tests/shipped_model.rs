@@ -192,8 +192,8 @@ fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
 }
 
 /// `--ego-length images` chooses each calibrated window's stretch from its
-/// images (within the candidates around the gain) and says so; the default
-/// uses the gain.
+/// images (within the candidates around the gain) and says so; `ground`, the
+/// default, from the road's, then each step's length; `gain` uses the gain.
 #[test]
 fn ego_length_from_the_images_or_the_road_stretches_calibrated_windows_and_says_so() {
     let dir = tempfile::tempdir().unwrap();
@@ -260,6 +260,24 @@ fn ego_length_from_the_images_or_the_road_stretches_calibrated_windows_and_says_
         ground_record["ground_scaled_windows"],
         ground.windows.to_string()
     );
+    // Each window's steps between timesteps are searched, and most are set.
+    assert!(
+        ground.road_steps >= ground.windows,
+        "{} steps",
+        ground.road_steps
+    );
+    assert!(
+        2 * ground.road_steps_set >= ground.road_steps,
+        "{} of {} steps set",
+        ground.road_steps_set,
+        ground.road_steps
+    );
+    assert_eq!(
+        ground_record["road_steps_set"],
+        format!("{}/{}", ground.road_steps_set, ground.road_steps)
+    );
+    assert_eq!(images.road_steps, 0, "the model's depth does not set steps");
+    assert_eq!(by_gain.road_steps, 0);
     // A road 5 m above the base frame puts every camera under it: no road
     // to compare, so the gain is used and the points are left as they are.
     let (buried, _) = run(EgoLength::Ground, 5.0);
@@ -353,7 +371,7 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
     // (log, extra arguments, the model that must run, the metadata it gets)
     // Without calibration `process` discovers the rig with the metadata-free model, then
     // runs the default given it ("self_calibration"); --metadata none is the first pass alone.
-    let cases: [(&Path, &[&str], &str, &str); 7] = [
+    let cases: [(&Path, &[&str], &str, &str); 6] = [
         (&calibrated, &[], "default", "all"),
         (
             &calibrated,
@@ -365,8 +383,6 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         (&bare, &["--metadata", "none"], "metadata-free", "none"),
         (&calibrated, &["--self-calibrate"], "default", "all"),
         (&mono_bare, &[], "default", "all"),
-        // The road needs the log's base frame: one pass, as before self-calibration.
-        (&bare, &["--ego-length", "ground"], "metadata-free", "none"),
     ];
     for (index, (log, extra, expected_model, expected_metadata)) in cases.into_iter().enumerate() {
         let report_path = dir.path().join(format!("report-{index}.json"));
@@ -415,6 +431,17 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
                 .collect();
             assert!(leftovers.is_empty(), "case {index}: {leftovers:?}");
         }
+        // Only a rig discovered by a first pass lacks the vehicle's base frame (its
+        // windows, where fused, keep the gain's length: tests/eval_e2e.rs).
+        let no_road = report["warnings"]
+            .as_array()
+            .expect("warnings")
+            .iter()
+            .any(|w| {
+                w.as_str()
+                    .is_some_and(|w| w.contains("a discovered rig has no base frame"))
+            });
+        assert!(!no_road || two_pass, "case {index}: {}", report["warnings"]);
         // The calibration audit is printed per camera where the log has a calibration (with
         // --self-calibrate it is the discovery pass's estimate that is audited).
         let stdout = String::from_utf8_lossy(&output.stdout);

@@ -916,14 +916,6 @@ fn evaluate_loaded(
                 ..Default::default()
             };
             let self_calibration = if label == "discovered" {
-                if options.ego_length == EgoLength::Ground {
-                    // As `process`, which refuses it: a discovered rig has no road frame.
-                    notes.push(format!(
-                        "{} metadata {label}: skipped: --ego-length ground needs the log's own calibration",
-                        path.display()
-                    ));
-                    continue;
-                }
                 let Some(first_pass) = &first_pass else {
                     notes.push(format!(
                         "{} metadata {label}: skipped: no metadata-none run",

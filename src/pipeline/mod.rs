@@ -121,7 +121,6 @@ pub enum PoseRefinement {
 #[serde(rename_all = "lowercase")]
 pub enum EgoLength {
     /// The model's ego gain (`ego_gain.json`), the same for every window.
-    #[default]
     Gain,
     /// Per window, the stretch that makes frames of different timesteps
     /// agree best in the images through the model's depth
@@ -136,8 +135,15 @@ pub enum EgoLength {
     /// (REP 105's base_footprint; [`ProcessOptions::road_z_m`] moves it).
     /// Only pixels looking at least `photometric::GROUND_MIN_DEPRESSION_DEG`
     /// down are compared, and the window's points are scaled so that the
-    /// model's own road lies there too (`rigid::ground_depth_scale`). Needs
-    /// a base frame; the ego gain where the images do not settle it.
+    /// model's own road lies there too (`rigid::ground_depth_scale`). Then
+    /// each step between timesteps gets its own length from the road
+    /// (`photometric::best_step_factors`): the model's steps barely follow
+    /// the true ones. The default since 2026-12-23: held out Calib 94.8
+    /// (gain) to 96.2, the sample log 73.1 to 92.0 (docs/design-notes.md,
+    /// "Step lengths from the road"). Where the base frame is unknown (no
+    /// extrinsics, or a rig discovered by a first pass) or the images do not
+    /// settle a length, the ego gain's.
+    #[default]
     Ground,
 }
 
@@ -224,6 +230,10 @@ pub struct ProcessReport {
     /// model's road lies at the calibrated camera height, and the median factor.
     pub ground_scaled_windows: usize,
     pub ground_depth_scale_median: Option<f64>,
+    /// With `EgoLength::Ground`: steps between timesteps of calibrated windows
+    /// whose own length the road's images were asked for, and those they set.
+    pub road_steps: usize,
+    pub road_steps_set: usize,
     /// Calibrated windows whose rig the images turned (`--pose-refinement
     /// images`), and the median of their yaw rates' sizes (deg/s).
     pub turned_windows: usize,
@@ -389,10 +399,6 @@ pub fn process_self_calibrated(
     mut on_window: impl FnMut(Pass, usize, usize),
     sink: &mut dyn WindowSink,
 ) -> Result<ProcessReport, PipelineError> {
-    if options.ego_length == EgoLength::Ground {
-        // Refused before the first pass, not after it.
-        return Err(ground_needs_calibration());
-    }
     let input = scanned.reader.info.path.clone();
     let scratch = first_pass_path(output);
     let first_options = ProcessOptions {
@@ -491,13 +497,6 @@ pub fn process_self_calibrated(
     Ok(report)
 }
 
-fn ground_needs_calibration() -> PipelineError {
-    PipelineError::Input(
-        "--ego-length ground needs the log's own calibration: a discovered rig has no road to stand on"
-            .into(),
-    )
-}
-
 /// Where the first pass of [`process_self_calibrated`] writes: beside the output.
 fn first_pass_path(output: &Path) -> PathBuf {
     let name = output
@@ -528,9 +527,6 @@ pub fn process_scanned_with_sink(
     } = scanned;
     reader.require_cameras()?;
     if let Some(calibration) = &options.self_calibration {
-        if options.ego_length == EgoLength::Ground {
-            return Err(ground_needs_calibration());
-        }
         calibration
             .apply(&mut reader.info.cameras)
             .map_err(|why| PipelineError::Input(format!("discovered calibration: {why}")))?;
@@ -607,6 +603,9 @@ pub fn process_scanned_with_sink(
         refined_frames: 0,
         // The road frame: the base frame lowered (or raised) to the road.
         road_from_base: Isometry3::translation(0.0, 0.0, -options.road_z_m),
+        base_is_vehicle: options.self_calibration.is_none(),
+        road_steps: 0,
+        road_steps_set: 0,
         photometric_stretches: Vec::new(),
         ground_depth_scales: Vec::new(),
         yaw_rates: Vec::new(),
@@ -657,11 +656,18 @@ pub fn process_scanned_with_sink(
             state.assumed_intrinsics
         ));
     }
-    if options.ego_length == EgoLength::Ground && base_from_ref.is_none() {
-        warnings.push(format!(
-            "--ego-length ground: the reference camera {} has no extrinsics to a base frame, so the road is not known; the model's ego gain was used",
-            info.cameras[reference].name
-        ));
+    if options.ego_length == EgoLength::Ground && state.rig_fused_frames > 0 {
+        if options.self_calibration.is_some() {
+            warnings.push(
+                "trajectory length: a discovered rig has no base frame on the road, so the model's ego gain was used (and the rig was not turned by its images)"
+                    .to_string(),
+            );
+        } else if base_from_ref.is_none() {
+            warnings.push(format!(
+                "trajectory length: the reference camera {} has no extrinsics to a base frame, so the road is not known; the model's ego gain was used (and the rig was not turned by its images)",
+                info.cameras[reference].name
+            ));
+        }
     }
     if frame_errors > 20 {
         warnings.push(format!(
@@ -752,6 +758,8 @@ pub fn process_scanned_with_sink(
         ground_depth_scale_median: crate::util::stats::median(
             state.ground_depth_scales.iter().copied(),
         ),
+        road_steps: state.road_steps,
+        road_steps_set: state.road_steps_set,
         turned_windows: state.yaw_rates.len(),
         yaw_rate_median_deg_s: crate::util::stats::median(
             state.yaw_rates.iter().map(|rate| rate.abs().to_degrees()),
@@ -910,6 +918,10 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             report.turned_windows.to_string(),
         ),
         (
+            "road_steps_set".to_string(),
+            format!("{}/{}", report.road_steps_set, report.road_steps),
+        ),
+        (
             "pose_refinement".to_string(),
             match report.pose_refinement {
                 PoseRefinement::Off => "off",
@@ -956,6 +968,12 @@ struct RunState {
     refined_frames: u64,
     /// Base frame to the road frame (the road at z = 0), for `EgoLength::Ground`.
     road_from_base: Isometry3<f64>,
+    /// Whether the log's base frame is the vehicle's (z up, the road below):
+    /// not a rig discovered by a first pass, whose frame is a camera's.
+    base_is_vehicle: bool,
+    /// Steps between timesteps the road's images searched, and set.
+    road_steps: usize,
+    road_steps_set: usize,
     /// Per calibrated window whose trajectory length the images chose, that stretch.
     photometric_stretches: Vec<f64>,
     /// Per window whose points the road scaled (`EgoLength::Ground`), the factor.
@@ -1074,6 +1092,8 @@ impl RunState {
         if self.rigid_rig != RigidRig::Off {
             // The model shrinks the ego motion by how many cameras the window has.
             let window_cameras: BTreeSet<usize> = window.frames.iter().map(|f| f.camera).collect();
+            // The road and the vertical need the vehicle's base frame.
+            let vehicle_from_ref = base_from_ref.filter(|_| self.base_is_vehicle);
             let fused = rigid::fuse_rig_timesteps(
                 &mut cameras,
                 window,
@@ -1081,12 +1101,12 @@ impl RunState {
                 match self.ego_length {
                     EgoLength::Gain => None,
                     EgoLength::Images => predictor.predicts_depth().then_some(PhotoDepth::Model),
-                    EgoLength::Ground => base_from_ref.map(|base_from_ref| {
+                    EgoLength::Ground => vehicle_from_ref.map(|base_from_ref| {
                         PhotoDepth::Ground(self.road_from_base * base_from_ref)
                     }),
                 },
                 // The turn needs the model's depth and the vehicle's vertical.
-                base_from_ref
+                vehicle_from_ref
                     .filter(|_| {
                         self.pose_refinement == PoseRefinement::Images && predictor.predicts_depth()
                     })
@@ -1096,9 +1116,12 @@ impl RunState {
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);
             self.yaw_rates.extend(fused.yaw_rate);
-            // The turn is a refinement by the images: its time leaves this stage's clock.
-            times.refine_s += fused.turn_s;
-            times.decode_s -= fused.turn_s;
+            self.road_steps += fused.steps_searched;
+            self.road_steps_set += fused.steps_set;
+            // The turn and the steps are refinements by the images: their time leaves this
+            // stage's clock.
+            times.refine_s += fused.search_s;
+            times.decode_s -= fused.search_s;
             if fused.frames == 0 && self.rigid_rig == RigidRig::Estimated {
                 if refine_rig_trajectory {
                     // fused and searched below, from each trajectory start

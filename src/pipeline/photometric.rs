@@ -335,6 +335,59 @@ pub fn best_stretch(
     Some(stretch)
 }
 
+/// Rounds of [`best_step_factors`] over all steps: a step searched first is
+/// scored with the later ones still at the window's stretch, so a second
+/// round moves it again (docs/design-notes.md, "Step lengths from the
+/// road": one round to two).
+pub const STEP_ROUNDS: usize = 2;
+
+/// Each step's length of a trajectory from the images: `poses_at(factors)`
+/// poses the window with the step into timestep k scaled by `factors[k]`
+/// (1 everywhere is the trajectory as it is; the step from k - 1 to k after
+/// `anchor`, from k to k - 1 up to it). The factors are searched one at a
+/// time outwards from the anchor, [`STEP_ROUNDS`] times over, each by
+/// [`best_stretch`]'s search on all pairs of frames of different timesteps
+/// (block coordinate descent on the window's dissimilarity). A step whose
+/// curve has no clear minimum keeps its factor. Returns `timesteps` factors
+/// and how many steps the images set (in any round).
+///
+/// One stretch for the whole window keeps the model's shape of the
+/// trajectory, and that shape barely follows the true motion (model cards,
+/// "How the predicted ego motion follows the true one"): a car that slows
+/// down within the window, or the short steps of a 10 Hz log, need each
+/// step's own length (docs/design-notes.md, "Step lengths from the road").
+pub fn best_step_factors(
+    poses_at: impl Fn(&[f64]) -> PosedFrames + Sync,
+    views: &[Option<PhotoView>],
+    timesteps: usize,
+    anchor: usize,
+) -> (Vec<f64>, usize) {
+    let mut factors = vec![1.0; timesteps];
+    let mut set = vec![false; timesteps];
+    let order: Vec<usize> = (anchor + 1..timesteps)
+        .chain((1..=anchor.min(timesteps.saturating_sub(1))).rev())
+        .collect();
+    for _ in 0..STEP_ROUNDS {
+        for &k in &order {
+            let found = best_stretch(
+                |f| {
+                    let mut trial = factors.clone();
+                    trial[k] *= f;
+                    poses_at(&trial)
+                },
+                views,
+                1.0,
+            );
+            tracing::debug!("photometric step {k} factor {found:?}");
+            if let Some(f) = found {
+                factors[k] *= f;
+                set[k] = true;
+            }
+        }
+    }
+    (factors, set.iter().filter(|&&s| s).count())
+}
+
 /// How far [`refine_groups`] searches around each group's poses.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSearch {
@@ -1002,6 +1055,68 @@ mod tests {
         };
         let stretch = best_stretch(poses_at, &views, 1.0).expect("a clear minimum");
         assert!((stretch - 2.5).abs() < 0.1, "stretch {stretch}");
+    }
+
+    #[test]
+    fn each_step_of_a_slowing_trajectory_gets_its_own_length_from_the_road() {
+        // 2.5 m, then 1 m, then 0.4 m along the road; the "model" says 1 m each.
+        let along = [0.0, 2.5, 3.5, 3.9];
+        let truth: Vec<Isometry3<f64>> = along.iter().map(|&x| road_from_camera(x)).collect();
+        let views: Vec<Option<PhotoView>> = truth.iter().map(|p| Some(road_view(p))).collect();
+        let poses_at = |factors: &[f64]| -> PosedFrames {
+            let mut x = 0.0;
+            (0..truth.len())
+                .map(|t| {
+                    if t > 0 {
+                        x += factors[t];
+                    }
+                    (t, t, truth[0].inverse() * road_from_camera(x))
+                })
+                .collect()
+        };
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0);
+        assert_eq!(set, 3, "{factors:?}");
+        assert_eq!(factors[0], 1.0);
+        // Each timestep within 5 cm of where it is (the "model" put them 1.5 m,
+        // 1.5 m and 0.9 m off; its steps are 1 m, so the factors are metres).
+        let mut x = 0.0;
+        for k in 1..along.len() {
+            x += factors[k];
+            assert!((x - along[k]).abs() < 0.05, "timestep {k}: {factors:?}");
+        }
+    }
+
+    #[test]
+    fn a_step_the_images_cannot_settle_keeps_its_length() {
+        // A flat grey road: no curve has a minimum.
+        let truth: Vec<Isometry3<f64>> = (0..3).map(|t| road_from_camera(t as f64)).collect();
+        let k = intrinsics();
+        let views: Vec<Option<PhotoView>> = truth
+            .iter()
+            .map(|p| {
+                PhotoView::of_road(
+                    SIZE,
+                    SIZE,
+                    vec![0.5; SIZE * SIZE],
+                    vec![true; SIZE * SIZE],
+                    k.clone(),
+                    p,
+                )
+            })
+            .collect();
+        let poses_at = |factors: &[f64]| -> PosedFrames {
+            let mut x = 0.0;
+            (0..truth.len())
+                .map(|t| {
+                    if t > 0 {
+                        x += factors[t];
+                    }
+                    (t, t, truth[0].inverse() * road_from_camera(x))
+                })
+                .collect()
+        };
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0);
+        assert_eq!((factors, set), (vec![1.0; 3], 0));
     }
 
     /// Centres of four cameras along the wall and the "model's" guesses:

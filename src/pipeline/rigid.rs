@@ -17,7 +17,8 @@ use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
 use super::photometric::{
-    best_stretch, best_yaw_rate, window_frame, PhotoView, PosedFrames, GROUND_CAMERA_HEIGHT_M,
+    best_step_factors, best_stretch, best_yaw_rate, window_frame, PhotoView, PosedFrames,
+    GROUND_CAMERA_HEIGHT_M,
 };
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
@@ -31,7 +32,9 @@ use super::photometric::{
 /// (`photometric::best_stretch`; the calibration's intrinsics, which the
 /// model was given with the rig); else, or where the images do not settle
 /// it, by `ego_gain`, a model's measured shrink of the ego motion
-/// (`EgoGain`; 1 leaves it).
+/// (`EgoGain`; 1 leaves it). With the road's depth (`PhotoDepth::Ground`)
+/// each step between timesteps is then given its own length by the images
+/// (`photometric::best_step_factors`).
 ///
 /// With `turn_up` (the window frame's vertical), the fused rig is first
 /// turned about it at the yaw rate whose images agree best through the
@@ -79,6 +82,11 @@ pub fn fuse_rig_timesteps(
         }
         _ => None,
     };
+    // Only the road's depth is metric enough to set each step: the model's own
+    // makes them worse (docs/design-notes.md, "Step lengths from the road").
+    let road_views = views
+        .as_deref()
+        .filter(|_| matches!(photometric, Some(PhotoDepth::Ground(_))));
     Placement {
         depth_scale,
         ..place_from_rig(
@@ -86,6 +94,7 @@ pub fn fuse_rig_timesteps(
             &mounting,
             ego_gain,
             views.as_deref(),
+            road_views,
             turn_up.zip(turn_views.as_deref().or(views.as_deref())),
         )
     }
@@ -214,6 +223,7 @@ fn place_from_rig(
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
     ego_gain: f64,
     views: Option<&[Option<PhotoView>]>,
+    road_views: Option<&[Option<PhotoView>]>,
     turn: Option<(Vector3<f64>, &[Option<PhotoView>])>,
 ) -> Placement {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
@@ -337,6 +347,28 @@ fn place_from_rig(
         return Placement::default();
     };
     let stretch = photometric.unwrap_or(ego_gain);
+    // Then each step's own length, outwards from the anchor: the step into
+    // timestep k is factor k's (k - 1 to k after the anchor, k to k - 1 up to it).
+    let (mut steps_searched, mut steps_set) = (0, 0);
+    let steps_clock = std::time::Instant::now();
+    if let Some(road_views) = road_views.filter(|_| groups.len() > 1) {
+        steps_searched = groups.len() - 1;
+        let (factors, set) = best_step_factors(
+            |factors| {
+                stretched_poses(
+                    &with_step_factors(&groups, anchor_group, factors),
+                    anchor,
+                    stretch,
+                )
+            },
+            road_views,
+            groups.len(),
+            anchor_group,
+        );
+        groups = with_step_factors(&groups, anchor_group, &factors);
+        steps_set = set;
+    }
+    let search_s = turn_s + steps_clock.elapsed().as_secs_f64();
     let poses = stretched_poses(&groups, anchor, stretch);
     for (_, index, ref_from_cam) in &poses {
         move_frame(&mut frames[*index], *ref_from_cam);
@@ -346,8 +378,34 @@ fn place_from_rig(
         photometric_stretch: photometric,
         depth_scale: None,
         yaw_rate: yaw_rate.map(|(_, rate)| rate),
-        turn_s,
+        search_s,
+        steps_searched,
+        steps_set,
     }
+}
+
+/// `groups` with the step into timestep k (from k - 1 after `anchor`, from
+/// k + 1 up to it) scaled by `factors[k]`: the anchor stays, and each
+/// timestep's velocity is taken again from the new positions (it takes out
+/// the trigger skew, which a slowing rig's old velocity would get wrong).
+fn with_step_factors(groups: &[RigTimestep], anchor: usize, factors: &[f64]) -> Vec<RigTimestep> {
+    let factor = |k: usize| factors.get(k).copied().unwrap_or(1.0);
+    let mut scaled = groups.to_vec();
+    for k in anchor + 1..groups.len() {
+        let step = groups[k].position - groups[k - 1].position;
+        scaled[k].position = scaled[k - 1].position + step * factor(k);
+    }
+    for k in (0..anchor.min(groups.len())).rev() {
+        let step = groups[k + 1].position - groups[k].position;
+        scaled[k].position = scaled[k + 1].position - step * factor(k + 1);
+    }
+    let velocities: Vec<Vector3<f64>> = (0..scaled.len())
+        .map(|k| rig_velocity(&scaled, k).0)
+        .collect();
+    for (group, velocity) in scaled.iter_mut().zip(velocities) {
+        group.velocity = velocity;
+    }
+    scaled
 }
 
 /// What `fuse_rig_timesteps` did to a window.
@@ -363,9 +421,14 @@ pub struct Placement {
     pub depth_scale: Option<f64>,
     /// The yaw rate (rad/s) the rig was turned at, where the images chose one.
     pub yaw_rate: Option<f64>,
-    /// Seconds the turn's search took (a refinement by the images, timed apart
-    /// from the fusion).
-    pub turn_s: f64,
+    /// Seconds the searches of the turn and of each step's length took
+    /// (refinements by the images, timed apart from the fusion).
+    pub search_s: f64,
+    /// Steps between timesteps whose own length the road's images were
+    /// asked for (`PhotoDepth::Ground`, `photometric::best_step_factors`),
+    /// and those they set (the rest keep the window's stretch).
+    pub steps_searched: usize,
+    pub steps_set: usize,
 }
 
 /// `groups` turned about `up` (the window frame's vertical) at `rate` rad/s
@@ -581,7 +644,7 @@ mod tests {
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, None).frames,
             8
         );
         assert_eq!(frames[8].ref_from_cam, loner);
@@ -623,7 +686,7 @@ mod tests {
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 2.0, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 2.0, None, None, None).frames,
             6
         );
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
@@ -668,7 +731,7 @@ mod tests {
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, None).frames,
             12
         );
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
@@ -742,7 +805,7 @@ mod tests {
             ((1, 0), Isometry3::identity()),
         ]);
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, None).frames,
             0
         );
         assert_eq!(frames[0].ref_from_cam, own);
