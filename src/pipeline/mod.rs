@@ -139,7 +139,7 @@ pub enum EgoLength {
     /// each step between timesteps gets its own length from the road
     /// (`photometric::best_step_factors`): the model's steps barely follow
     /// the true ones. The default since 2026-12-23: held out Calib 94.8
-    /// (gain) to 96.2, the sample log 73.1 to 92.0 (docs/design-notes.md,
+    /// (gain) to 96.2, the sample log 73.1 to 92.1 (docs/design-notes.md,
     /// "Step lengths from the road"). Where the base frame is unknown (no
     /// extrinsics, or a rig discovered by a first pass) or the images do not
     /// settle a length, the ego gain's.

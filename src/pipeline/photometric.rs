@@ -342,9 +342,9 @@ pub fn best_stretch(
 pub const STEP_ROUNDS: usize = 2;
 
 /// Each step's length of a trajectory from the images: `poses_at(factors)`
-/// poses the window with the step into timestep k scaled by `factors[k]`
-/// (1 everywhere is the trajectory as it is; the step from k - 1 to k after
-/// `anchor`, from k to k - 1 up to it). The factors are searched one at a
+/// poses the window with the step between timesteps k - 1 and k scaled by
+/// `factors[k]` (1 everywhere is the trajectory as it is; the timestep
+/// `anchor` stays). The factors are searched one at a
 /// time outwards from the anchor, [`STEP_ROUNDS`] times over, each by
 /// [`best_stretch`]'s search on all pairs of frames of different timesteps
 /// (block coordinate descent on the window's dissimilarity). A step whose

@@ -347,8 +347,8 @@ fn place_from_rig(
         return Placement::default();
     };
     let stretch = photometric.unwrap_or(ego_gain);
-    // Then each step's own length, outwards from the anchor: the step into
-    // timestep k is factor k's (k - 1 to k after the anchor, k to k - 1 up to it).
+    // Then each step's own length, outwards from the anchor (factor k scales
+    // the step between timesteps k - 1 and k).
     let (mut steps_searched, mut steps_set) = (0, 0);
     let steps_clock = std::time::Instant::now();
     if let Some(road_views) = road_views.filter(|_| groups.len() > 1) {
@@ -384,8 +384,8 @@ fn place_from_rig(
     }
 }
 
-/// `groups` with the step into timestep k (from k - 1 after `anchor`, from
-/// k + 1 up to it) scaled by `factors[k]`: the anchor stays, and each
+/// `groups` with the step between timesteps k - 1 and k scaled by
+/// `factors[k]` (missing factors are 1): the anchor stays, and each
 /// timestep's velocity is taken again from the new positions (it takes out
 /// the trigger skew, which a slowing rig's old velocity would get wrong).
 fn with_step_factors(groups: &[RigTimestep], anchor: usize, factors: &[f64]) -> Vec<RigTimestep> {
