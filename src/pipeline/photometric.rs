@@ -1057,23 +1057,27 @@ mod tests {
         assert!((stretch - 2.5).abs() < 0.1, "stretch {stretch}");
     }
 
+    /// A road camera per timestep whose "model" steps 1 m along the road,
+    /// each step scaled by its factor, in the first camera's frame.
+    fn one_metre_steps(truth: &[Isometry3<f64>], factors: &[f64]) -> PosedFrames {
+        let mut x = 0.0;
+        (0..truth.len())
+            .map(|t| {
+                if t > 0 {
+                    x += factors[t];
+                }
+                (t, t, truth[0].inverse() * road_from_camera(x))
+            })
+            .collect()
+    }
+
     #[test]
     fn each_step_of_a_slowing_trajectory_gets_its_own_length_from_the_road() {
         // 2.5 m, then 1 m, then 0.4 m along the road; the "model" says 1 m each.
         let along = [0.0, 2.5, 3.5, 3.9];
         let truth: Vec<Isometry3<f64>> = along.iter().map(|&x| road_from_camera(x)).collect();
         let views: Vec<Option<PhotoView>> = truth.iter().map(|p| Some(road_view(p))).collect();
-        let poses_at = |factors: &[f64]| -> PosedFrames {
-            let mut x = 0.0;
-            (0..truth.len())
-                .map(|t| {
-                    if t > 0 {
-                        x += factors[t];
-                    }
-                    (t, t, truth[0].inverse() * road_from_camera(x))
-                })
-                .collect()
-        };
+        let poses_at = |factors: &[f64]| one_metre_steps(&truth, factors);
         let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0);
         assert_eq!(set, 3, "{factors:?}");
         assert_eq!(factors[0], 1.0);
@@ -1104,17 +1108,7 @@ mod tests {
                 )
             })
             .collect();
-        let poses_at = |factors: &[f64]| -> PosedFrames {
-            let mut x = 0.0;
-            (0..truth.len())
-                .map(|t| {
-                    if t > 0 {
-                        x += factors[t];
-                    }
-                    (t, t, truth[0].inverse() * road_from_camera(x))
-                })
-                .collect()
-        };
+        let poses_at = |factors: &[f64]| one_metre_steps(&truth, factors);
         let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0);
         assert_eq!((factors, set), (vec![1.0; 3], 0));
     }
