@@ -363,10 +363,11 @@ pub fn best_step_factors(
     anchor: usize,
 ) -> (Vec<f64>, usize) {
     let mut factors = vec![1.0; timesteps];
+    if anchor >= timesteps {
+        return (factors, 0);
+    }
     let mut set = vec![false; timesteps];
-    let order: Vec<usize> = (anchor + 1..timesteps)
-        .chain((1..=anchor.min(timesteps.saturating_sub(1))).rev())
-        .collect();
+    let order: Vec<usize> = (anchor + 1..timesteps).chain((1..=anchor).rev()).collect();
     for _ in 0..STEP_ROUNDS {
         for &k in &order {
             let found = best_stretch(
@@ -1092,7 +1093,8 @@ mod tests {
 
     #[test]
     fn a_step_the_images_cannot_settle_keeps_its_length() {
-        // A flat grey road: no curve has a minimum.
+        // A flat grey road: no pair can be scored (a flat image has no
+        // correlation), so no step's curve exists.
         let truth: Vec<Isometry3<f64>> = (0..3).map(|t| road_from_camera(t as f64)).collect();
         let k = intrinsics();
         let views: Vec<Option<PhotoView>> = truth

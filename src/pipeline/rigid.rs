@@ -84,9 +84,7 @@ pub fn fuse_rig_timesteps(
     };
     // Only the road's depth is metric enough to set each step: the model's own
     // makes them worse (docs/design-notes.md, "Step lengths from the road").
-    let road_views = views
-        .as_deref()
-        .filter(|_| matches!(photometric, Some(PhotoDepth::Ground(_))));
+    let search_steps = matches!(photometric, Some(PhotoDepth::Ground(_)));
     Placement {
         depth_scale,
         ..place_from_rig(
@@ -94,7 +92,7 @@ pub fn fuse_rig_timesteps(
             &mounting,
             ego_gain,
             views.as_deref(),
-            road_views,
+            search_steps,
             turn_up.zip(turn_views.as_deref().or(views.as_deref())),
         )
     }
@@ -223,7 +221,7 @@ fn place_from_rig(
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
     ego_gain: f64,
     views: Option<&[Option<PhotoView>]>,
-    road_views: Option<&[Option<PhotoView>]>,
+    search_steps: bool,
     turn: Option<(Vector3<f64>, &[Option<PhotoView>])>,
 ) -> Placement {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
@@ -351,7 +349,7 @@ fn place_from_rig(
     // the step between timesteps k - 1 and k).
     let (mut steps_searched, mut steps_set) = (0, 0);
     let steps_clock = std::time::Instant::now();
-    if let Some(road_views) = road_views.filter(|_| groups.len() > 1) {
+    if let Some(road_views) = views.filter(|_| search_steps && groups.len() > 1) {
         steps_searched = groups.len() - 1;
         let (factors, set) = best_step_factors(
             |factors| {
@@ -391,14 +389,7 @@ fn place_from_rig(
 fn with_step_factors(groups: &[RigTimestep], anchor: usize, factors: &[f64]) -> Vec<RigTimestep> {
     let factor = |k: usize| factors.get(k).copied().unwrap_or(1.0);
     let mut scaled = groups.to_vec();
-    for k in anchor + 1..groups.len() {
-        let step = groups[k].position - groups[k - 1].position;
-        scaled[k].position = scaled[k - 1].position + step * factor(k);
-    }
-    for k in (0..anchor.min(groups.len())).rev() {
-        let step = groups[k + 1].position - groups[k].position;
-        scaled[k].position = scaled[k + 1].position - step * factor(k + 1);
-    }
+    rebuild_steps(groups, &mut scaled, anchor, |_, k, step| step * factor(k));
     let velocities: Vec<Vector3<f64>> = (0..scaled.len())
         .map(|k| rig_velocity(&scaled, k).0)
         .collect();
@@ -448,16 +439,9 @@ fn turned_groups(
     };
     let turn = |t: f64| UnitQuaternion::from_scaled_axis(up * (rate * (t - t0)));
     let mut turned = groups.to_vec();
-    for k in anchor + 1..groups.len() {
-        let step = groups[k].position - groups[k - 1].position;
-        turned[k].position =
-            turned[k - 1].position + turn(0.5 * (groups[k].time + groups[k - 1].time)) * step;
-    }
-    for k in (0..anchor).rev() {
-        let step = groups[k + 1].position - groups[k].position;
-        turned[k].position =
-            turned[k + 1].position - turn(0.5 * (groups[k].time + groups[k + 1].time)) * step;
-    }
+    rebuild_steps(groups, &mut turned, anchor, |j, k, step| {
+        turn(0.5 * (groups[j].time + groups[k].time)) * step
+    });
     for group in &mut turned {
         let rotation = turn(group.time);
         group.rotation = rotation * group.rotation;
@@ -466,6 +450,25 @@ fn turned_groups(
         group.omega += group.rotation.inverse() * (up * rate);
     }
     turned
+}
+
+/// Places `rebuilt`'s timesteps outwards from `anchor` (which stays) by the
+/// steps of `groups` between neighbouring timesteps j = k - 1 and k, each
+/// changed by `new_step(j, k, step)`.
+fn rebuild_steps(
+    groups: &[RigTimestep],
+    rebuilt: &mut [RigTimestep],
+    anchor: usize,
+    new_step: impl Fn(usize, usize, Vector3<f64>) -> Vector3<f64>,
+) {
+    for k in anchor + 1..groups.len() {
+        let step = groups[k].position - groups[k - 1].position;
+        rebuilt[k].position = rebuilt[k - 1].position + new_step(k - 1, k, step);
+    }
+    for j in (0..anchor.min(groups.len())).rev() {
+        let step = groups[j + 1].position - groups[j].position;
+        rebuilt[j].position = rebuilt[j + 1].position - new_step(j, j + 1, step);
+    }
 }
 
 /// Gives a frame a new pose. The pointmap is predicted in the window's
@@ -644,7 +647,7 @@ mod tests {
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, false, None).frames,
             8
         );
         assert_eq!(frames[8].ref_from_cam, loner);
@@ -686,7 +689,7 @@ mod tests {
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 2.0, None, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 2.0, None, false, None).frames,
             6
         );
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
@@ -731,7 +734,7 @@ mod tests {
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, false, None).frames,
             12
         );
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
@@ -805,7 +808,7 @@ mod tests {
             ((1, 0), Isometry3::identity()),
         ]);
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, false, None).frames,
             0
         );
         assert_eq!(frames[0].ref_from_cam, own);
