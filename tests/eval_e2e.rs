@@ -96,6 +96,20 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
     let still = report.static_reference().unwrap().metrics.unwrap().maa30;
     let straight = report.velocity_reference().unwrap().metrics.unwrap().maa30;
     assert!(still < double - 50.0, "static reference mAA {still}");
+    // The straight-ahead row drives at the mean training speed, not at the log's own.
+    let speed = rig3r::eval::run::reference_speed_mps();
+    let cruise = SynthConfig::default().speed_mps;
+    let ego = report
+        .velocity_reference()
+        .unwrap()
+        .metrics
+        .unwrap()
+        .ego_motion_scale
+        .unwrap();
+    assert!(
+        (ego - speed / cruise).abs() < 0.05,
+        "straight-ahead ego {ego} at {speed} m/s on a log driven at {cruise}"
+    );
     assert!(
         straight < double - 5.0,
         "constant-velocity reference mAA {straight}"

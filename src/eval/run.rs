@@ -22,7 +22,7 @@
 //!
 //! Two reference rows use no image, only the first rig pose of each window and
 //! the extrinsics: the rig standing still, and the rig driving straight ahead
-//! at [`REFERENCE_SPEED_MPS`].
+//! at the mean training speed ([`reference_speed_mps`]).
 
 use std::collections::BTreeMap;
 use std::fmt;
@@ -48,10 +48,17 @@ use crate::pipeline::{
 };
 use crate::rig::{MetadataSelection, WindowConfig};
 use crate::synth::{synthesize, RigPreset, SynthConfig, TrajectoryKind};
+use crate::train::sample::mean_training_speed_mps;
 
-/// Speed (m/s) of the constant-velocity reference row: the mean speed of the
-/// training logs, i.e. the synth default cruise speed (`SynthConfig::default()`).
-pub const REFERENCE_SPEED_MPS: f64 = 10.0;
+/// Speed (m/s) of the constant-velocity reference row: the rig's mean speed
+/// in the windows of the synthetic training sampler, which trained both
+/// shipped models (`train::sample::mean_training_speed_mps`, about 7.8).
+/// Until 2026-12-23 it was the synth default cruise speed, 10 m/s, which is
+/// every held-out log's own: an oracle, not the prior.
+pub fn reference_speed_mps() -> f64 {
+    static SPEED: std::sync::OnceLock<f64> = std::sync::OnceLock::new();
+    *SPEED.get_or_init(mean_training_speed_mps)
+}
 
 /// Held-out logs use synth seeds below this; training must use seeds >= it.
 pub const TRAINING_MIN_SEED: u64 = 1000;
@@ -307,6 +314,9 @@ pub struct EvalReport {
     pub ego_length: EgoLength,
     /// Refinement of metadata-free poses in the rows that run as `process`.
     pub pose_refinement: PoseRefinement,
+    /// Speed (m/s) of the no-image "straight ahead" row: the mean training
+    /// speed ([`reference_speed_mps`]).
+    pub reference_speed_mps: f64,
 }
 
 /// One run of the pipeline per held-out log: which metadata the model gets
@@ -390,7 +400,15 @@ fn settings() -> Vec<Setting> {
 }
 
 const STATIC_REFERENCE: &str = "reference: rig at its first pose (no image)";
-const VELOCITY_REFERENCE: &str = "reference: straight ahead at 10 m/s (no image)";
+/// The start of the constant-velocity row's name; its speed follows.
+const VELOCITY_REFERENCE: &str = "reference: straight ahead at";
+
+fn velocity_reference_name() -> String {
+    format!(
+        "{VELOCITY_REFERENCE} {:.1} m/s (no image)",
+        reference_speed_mps()
+    )
+}
 
 /// A pose that fails every threshold (for frames the pipeline did not pose).
 fn missing_pose() -> Isometry3<f64> {
@@ -514,6 +532,7 @@ impl EvalSink<'_> {
         let mut timesteps = Vec::new();
         let mut still = Vec::new();
         let mut moving = Vec::new();
+        let speed = reference_speed_mps();
         for frame in &output.window.frames {
             let (Some(gt), Some(base_from_cam)) = (
                 truth.world_from_cam(frame.camera, frame.timestamp_ns),
@@ -526,9 +545,7 @@ impl EvalSink<'_> {
             still.push(world_from_base0 * base_from_cam);
             let dt = (frame.timestamp_ns as f64 - t0 as f64) * 1e-9;
             moving.push(
-                world_from_base0
-                    * Isometry3::translation(REFERENCE_SPEED_MPS * dt, 0.0, 0.0)
-                    * base_from_cam,
+                world_from_base0 * Isometry3::translation(speed * dt, 0.0, 0.0) * base_from_cam,
             );
         }
         if let Ok(mut m) = pose_metrics_by_timestep(&still, &expected, &timesteps) {
@@ -1042,11 +1059,11 @@ fn evaluate_loaded(
     }
     if reference_logs > 0 {
         for (method, rows) in [
-            (STATIC_REFERENCE, &references.static_reference),
-            (VELOCITY_REFERENCE, &references.velocity_reference),
+            (STATIC_REFERENCE.to_string(), &references.static_reference),
+            (velocity_reference_name(), &references.velocity_reference),
         ] {
             pose.push(PoseRow {
-                method: method.to_string(),
+                method,
                 metadata: "-".into(),
                 model: "-".into(),
                 metrics: mean_pose(rows),
@@ -1090,6 +1107,7 @@ fn evaluate_loaded(
         point_confidence_threshold: options.confidence_threshold,
         ego_length: options.ego_length,
         pose_refinement: options.pose_refinement,
+        reference_speed_mps: reference_speed_mps(),
     })
 }
 
@@ -1106,7 +1124,9 @@ impl EvalReport {
     }
 
     pub fn velocity_reference(&self) -> Option<&PoseRow> {
-        self.pose_row(VELOCITY_REFERENCE)
+        self.pose
+            .iter()
+            .find(|r| r.metadata == "-" && r.method.starts_with(VELOCITY_REFERENCE))
     }
 }
 
@@ -1137,9 +1157,32 @@ impl fmt::Display for EvalReport {
             f,
             "Pose (Tables 1 and 5): percent over all frame pairs of each window, mean over windows; rot.med: median rotation error (deg); ego: predicted over true ego motion (metric runs); same-t / cross-t: RTA@15 over the pairs of one timestep (the rig's shape) / of different timesteps"
         )?;
+        let names: Vec<String> = self
+            .pose
+            .iter()
+            .map(|row| {
+                if row.metadata == "-" {
+                    row.method.clone()
+                } else {
+                    let indent = if matches!(row.metadata.as_str(), "cam" | "time" | "rig") {
+                        "  "
+                    } else {
+                        ""
+                    };
+                    format!("{indent}{} ({})", row.method, row.metadata)
+                }
+            })
+            .collect();
+        // Wide enough for the longest name, so the columns line up.
+        let width = names
+            .iter()
+            .map(|n| n.chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(48);
         writeln!(
             f,
-            "{:<48} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>5} {:>7} {:>6} {:>6} {:>7}",
+            "{:<width$} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>5} {:>7} {:>6} {:>6} {:>7}",
             "method (metadata)",
             "RRA@15",
             "RTA@15",
@@ -1153,21 +1196,11 @@ impl fmt::Display for EvalReport {
             "same-t",
             "cross-t"
         )?;
-        for row in &self.pose {
+        for (row, name) in self.pose.iter().zip(&names) {
             let m = row.metrics.as_ref();
-            let name = if row.metadata == "-" {
-                row.method.clone()
-            } else {
-                let indent = if matches!(row.metadata.as_str(), "cam" | "time" | "rig") {
-                    "  "
-                } else {
-                    ""
-                };
-                format!("{indent}{} ({})", row.method, row.metadata)
-            };
             writeln!(
                 f,
-                "{:<48} {} {} {} {} {} {} {} {:>7} {:>6} {} {}",
+                "{:<width$} {} {} {} {} {} {} {} {:>7} {:>6} {} {}",
                 name,
                 cell(m.map(|m| m.rra15), 6, 1),
                 cell(m.map(|m| m.rta15), 6, 1),

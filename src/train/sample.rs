@@ -37,6 +37,52 @@ const FRAME_RATE_HZ: f64 = 10.0;
 /// Width of the presets' wide cameras at scale 1 (pixels).
 const PRESET_WIDE_WIDTH: f64 = 160.0;
 
+/// Cruise speeds (m/s) of the training drives, drawn uniformly.
+pub const TRAINING_CRUISE_SPEED_MPS: (f64, f64) = (3.0, 15.0);
+
+/// Seconds into its drive at which a training window starts, drawn uniformly.
+pub const TRAINING_START_S: (f64, f64) = (0.0, 4.0);
+
+/// Span (s) over which [`mean_training_speed_mps`] averages each drive's
+/// speed: about a held-out window's (the paper's 2 s samples).
+const MEAN_SPEED_SPAN_S: f64 = 2.0;
+
+/// The rig's mean ground speed (m/s) in the training windows: what a model
+/// that learned only the prior would drive at, and the speed of `eval`'s
+/// no-image "straight ahead" row (issue 5: "the mean training speed").
+/// The expectation over the sampler's uniform draws of trajectory kind,
+/// cruise speed and start time of the base's speed over the next
+/// [`MEAN_SPEED_SPAN_S`], by the midpoint rule on a fixed grid and the first
+/// training scene seeds. Below the mean cruise speed: stop-and-go drives
+/// spend much of their time slow.
+pub fn mean_training_speed_mps() -> f64 {
+    const SPEEDS: usize = 12;
+    const STARTS: usize = 8;
+    const SEEDS: u64 = 4;
+    const TIMES: usize = 11;
+    let midpoint =
+        |(lo, hi): (f64, f64), i: usize, n: usize| lo + (hi - lo) * (i as f64 + 0.5) / n as f64;
+    let mut total = 0.0;
+    let mut count = 0usize;
+    for kind in TrajectoryKind::ALL {
+        for seed in TRAIN_SEED_START..TRAIN_SEED_START + SEEDS {
+            for i in 0..SPEEDS {
+                let trajectory =
+                    Trajectory::new(kind, midpoint(TRAINING_CRUISE_SPEED_MPS, i, SPEEDS), seed);
+                for j in 0..STARTS {
+                    let start = midpoint(TRAINING_START_S, j, STARTS);
+                    for k in 0..TIMES {
+                        total += trajectory
+                            .speed(start + MEAN_SPEED_SPAN_S * k as f64 / (TIMES - 1) as f64);
+                        count += 1;
+                    }
+                }
+            }
+        }
+    }
+    total / count as f64
+}
+
 /// A source of training windows with ground truth. Implementations must be
 /// pure functions of `(seed, step, index)` so that a resumed run sees
 /// exactly the samples an uninterrupted one would. Synthetic rendering is
@@ -228,7 +274,7 @@ impl SynthSource {
         let cfg = &self.config;
         let rig = *rng.pick(&RigPreset::ALL);
         let kind = *rng.pick(&TrajectoryKind::ALL);
-        let speed = rng.range(3.0, 15.0);
+        let speed = rng.range(TRAINING_CRUISE_SPEED_MPS.0, TRAINING_CRUISE_SPEED_MPS.1);
         let scene_seed = TRAIN_SEED_START + rng.next_u64() % TRAIN_SEED_COUNT;
         // The held-out evaluation scenes must never be trained on.
         debug_assert!(scene_seed >= EVAL_SEED_END);
@@ -271,7 +317,7 @@ impl SynthSource {
         let timesteps = frames.div_ceil(chosen.len());
         let stride = 1 + (rng.next_u64() % cfg.max_stride.max(1) as u64) as usize;
         let dt = stride as f64 / FRAME_RATE_HZ;
-        let start_s = rng.range(0.0, 4.0);
+        let start_s = rng.range(TRAINING_START_S.0, TRAINING_START_S.1);
         let end_s = start_s + timesteps as f64 * dt + 0.5;
         let trajectory = Trajectory::new(kind, speed, scene_seed);
         let scene = Scene::generate(scene_seed, &trajectory, end_s);
@@ -571,4 +617,38 @@ pub fn assemble(
         sample.frames.push(info.clone());
     }
     Ok(sample)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn mean_training_speed_matches_random_draws_of_the_sampler_and_is_below_the_mean_cruise() {
+        let speed = mean_training_speed_mps();
+        // Independent check: random drives drawn as `render_frames` draws them,
+        // each at a random time of its window.
+        let mut rng = Rng::new(0x5EED);
+        let draws = 3000;
+        let mut total = 0.0;
+        for _ in 0..draws {
+            let kind = *rng.pick(&TrajectoryKind::ALL);
+            let cruise = rng.range(TRAINING_CRUISE_SPEED_MPS.0, TRAINING_CRUISE_SPEED_MPS.1);
+            let seed = TRAIN_SEED_START + rng.next_u64() % TRAIN_SEED_COUNT;
+            let time = rng.range(TRAINING_START_S.0, TRAINING_START_S.1)
+                + rng.range(0.0, MEAN_SPEED_SPAN_S);
+            total += Trajectory::new(kind, cruise, seed).speed(time);
+        }
+        let sampled = total / draws as f64;
+        assert!(
+            (speed - sampled).abs() < 0.03 * sampled,
+            "quadrature {speed} against random draws {sampled}"
+        );
+        let mean_cruise = 0.5 * (TRAINING_CRUISE_SPEED_MPS.0 + TRAINING_CRUISE_SPEED_MPS.1);
+        // Stop-and-go drives are slow for part of their time; the others cruise.
+        assert!(
+            speed > TRAINING_CRUISE_SPEED_MPS.0 && speed < mean_cruise - 0.5,
+            "mean training speed {speed} against a mean cruise of {mean_cruise}"
+        );
+    }
 }
