@@ -771,6 +771,112 @@ mod tests {
             )
     }
 
+    /// The checks of `recovery_degrades_smoothly_with_noise` for one camera,
+    /// noise level and seed (`widest_tan`: the tangent of the half field of
+    /// view across the wider axis).
+    fn noise_degradation(
+        intrinsics: &Intrinsics,
+        ref_from_cam: &Isometry3<f64>,
+        sigma: f64,
+        seed: u64,
+        widest_tan: f64,
+    ) -> Result<(), TestCaseError> {
+        let clean = Raymap::from_camera(intrinsics, ref_from_cam);
+        let errors = |scale: f64, draw: u64| {
+            let noisy = noisy_raymap(&clean, scale * sigma, seed.wrapping_add(draw));
+            let recovered = recover_camera(&noisy, None).expect("noisy raymap recovers");
+            let rotation = recovered
+                .ref_from_cam
+                .rotation
+                .angle_to(&ref_from_cam.rotation);
+            // Both focal errors as one magnitude.
+            let focal = relative_error(recovered.intrinsics.fx, intrinsics.fx)
+                .hypot(relative_error(recovered.intrinsics.fy, intrinsics.fy));
+            (rotation, focal)
+        };
+        // Expected scale of the errors: noise averaged over N pixels, and
+        // amplified by 1 / tan(half field of view) for narrow lenses
+        // (roll about the axis and focal length are then weakly observed).
+        let half_fov_tan = (intrinsics.width as f64 / 2.0 / intrinsics.fx)
+            .min(intrinsics.height as f64 / 2.0 / intrinsics.fy);
+        let pixels = (intrinsics.width * intrinsics.height) as f64;
+        let scale = sigma * (1.0 + 1.0 / half_fov_tan) / pixels.sqrt();
+        // The focal fit divides noisy ray components (errors in the
+        // regressor), which adds a bias of a few σ² (1 + tan²) that does
+        // not average out over pixels; allow for it explicitly.
+        let focal_bias = |noise: f64| 8.0 * noise * noise * (1.0 + widest_tan * widest_tan);
+        let draws = 4u64;
+        let (mut focal_square_sum, mut focal_square_sum_8x) = (0.0, 0.0);
+        let (mut rotation_square_sum, mut rotation_square_sum_8x) = (0.0, 0.0);
+        for draw in 0..draws {
+            let (rotation, focal) = errors(1.0, draw);
+            let (rotation_8x, focal_8x) = errors(8.0, draw);
+            prop_assert!(
+                rotation < 8.0 * scale,
+                "rotation {rotation} vs scale {scale}"
+            );
+            prop_assert!(
+                focal < 20.0 * scale + focal_bias(sigma),
+                "focal {focal} vs {scale}"
+            );
+            prop_assert!(rotation_8x < 8.0 * 8.0 * scale);
+            prop_assert!(focal_8x < 8.0 * 20.0 * scale + focal_bias(8.0 * sigma));
+            rotation_square_sum += rotation * rotation;
+            rotation_square_sum_8x += rotation_8x * rotation_8x;
+            focal_square_sum += focal * focal;
+            focal_square_sum_8x += focal_8x * focal_8x;
+        }
+        // Rotation errors are linear in the noise level for the same draws
+        // (Arun's estimate has no first-order bias): 3 to 20 times larger at
+        // 8x, in RMS over draws. One draw's first-order error can all but
+        // vanish (7e-6 rad, then 25 times that at 8x: the drawn case below).
+        prop_assert!(
+            rotation_square_sum_8x > 9.0 * rotation_square_sum
+                && rotation_square_sum_8x < 400.0 * rotation_square_sum,
+            "rotation RMS {rotation_square_sum} -> {rotation_square_sum_8x} (squared sums)"
+        );
+        // Focal errors grow with the noise in RMS over draws (a single
+        // draw's linear error can cancel against the bias).
+        prop_assert!(
+            focal_square_sum_8x > 4.0 * focal_square_sum,
+            "focal RMS {focal_square_sum} -> {focal_square_sum_8x} (squared sums)"
+        );
+        Ok(())
+    }
+
+    /// A case the proptest drew once (CI, 2026-12-23), when the rotation's
+    /// linearity was checked per draw: one draw's error at 1x noise nearly
+    /// vanished (7e-6 rad), and at 8x it was 25 times larger.
+    #[test]
+    fn recovery_degrades_smoothly_with_noise_on_a_drawn_case() {
+        let intrinsics = Intrinsics {
+            width: 51,
+            height: 27,
+            fx: 136.857_452_828_779_74,
+            fy: 116.909_094_270_799_68,
+            cx: 25.5,
+            cy: 13.5,
+            distortion: Default::default(),
+        };
+        let rotation = UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+            0.358_541_958_960_430_73,
+            0.603_509_131_993_334_1,
+            -0.650_882_658_717_147_7,
+            -0.289_095_409_591_308_4,
+        ));
+        let ref_from_cam = Isometry3::from_parts(Translation3::identity(), rotation);
+        let widest_tan = (intrinsics.width as f64 / 2.0 / intrinsics.fx)
+            .max(intrinsics.height as f64 / 2.0 / intrinsics.fy);
+        noise_degradation(
+            &intrinsics,
+            &ref_from_cam,
+            0.002_327_790_341_234_441,
+            10_241_722_817_037_914_185,
+            widest_tan,
+        )
+        .unwrap();
+    }
+
     proptest! {
         // No failure persistence: a regression file would land outside this module's tree.
         #![proptest_config(ProptestConfig {
@@ -812,47 +918,7 @@ mod tests {
             let widest_tan = (intrinsics.width as f64 / 2.0 / intrinsics.fx)
                 .max(intrinsics.height as f64 / 2.0 / intrinsics.fy);
             prop_assume!(widest_tan < 1.5);
-            let clean = Raymap::from_camera(&intrinsics, &ref_from_cam);
-            let errors = |scale: f64, draw: u64| {
-                let noisy = noisy_raymap(&clean, scale * sigma, seed.wrapping_add(draw));
-                let recovered = recover_camera(&noisy, None).expect("noisy raymap recovers");
-                let rotation = recovered.ref_from_cam.rotation.angle_to(&ref_from_cam.rotation);
-                // Both focal errors as one magnitude.
-                let focal = relative_error(recovered.intrinsics.fx, intrinsics.fx)
-                    .hypot(relative_error(recovered.intrinsics.fy, intrinsics.fy));
-                (rotation, focal)
-            };
-            // Expected scale of the errors: noise averaged over N pixels, and
-            // amplified by 1 / tan(half field of view) for narrow lenses
-            // (roll about the axis and focal length are then weakly observed).
-            let half_fov_tan = (intrinsics.width as f64 / 2.0 / intrinsics.fx)
-                .min(intrinsics.height as f64 / 2.0 / intrinsics.fy);
-            let pixels = (intrinsics.width * intrinsics.height) as f64;
-            let scale = sigma * (1.0 + 1.0 / half_fov_tan) / pixels.sqrt();
-            // The focal fit divides noisy ray components (errors in the
-            // regressor), which adds a bias of a few σ² (1 + tan²) that does
-            // not average out over pixels; allow for it explicitly.
-            let focal_bias = |noise: f64| 8.0 * noise * noise * (1.0 + widest_tan * widest_tan);
-            let draws = 4u64;
-            let (mut focal_square_sum, mut focal_square_sum_8x) = (0.0, 0.0);
-            for draw in 0..draws {
-                let (rotation, focal) = errors(1.0, draw);
-                let (rotation_8x, focal_8x) = errors(8.0, draw);
-                prop_assert!(rotation < 8.0 * scale, "rotation {rotation} vs scale {scale}");
-                prop_assert!(focal < 20.0 * scale + focal_bias(sigma), "focal {focal} vs {scale}");
-                prop_assert!(rotation_8x < 8.0 * 8.0 * scale);
-                prop_assert!(focal_8x < 8.0 * 20.0 * scale + focal_bias(8.0 * sigma));
-                // Rotation errors are linear in the noise level for the same
-                // draws (Arun's estimate has no first-order bias).
-                prop_assert!(rotation_8x > 3.0 * rotation && rotation_8x < 20.0 * rotation,
-                    "rotation {rotation} -> {rotation_8x}");
-                focal_square_sum += focal * focal;
-                focal_square_sum_8x += focal_8x * focal_8x;
-            }
-            // Focal errors grow with the noise in RMS over draws (a single
-            // draw's linear error can cancel against the bias).
-            prop_assert!(focal_square_sum_8x > 4.0 * focal_square_sum,
-                "focal RMS {focal_square_sum} -> {focal_square_sum_8x} (squared sums)");
+            noise_degradation(&intrinsics, &ref_from_cam, sigma, seed, widest_tan)?;
         }
     }
 }
