@@ -771,16 +771,21 @@ mod tests {
             )
     }
 
+    /// Tangent of the half field of view across the camera's wider axis.
+    fn widest_half_fov_tan(intrinsics: &Intrinsics) -> f64 {
+        (intrinsics.width as f64 / 2.0 / intrinsics.fx)
+            .max(intrinsics.height as f64 / 2.0 / intrinsics.fy)
+    }
+
     /// The checks of `recovery_degrades_smoothly_with_noise` for one camera,
-    /// noise level and seed (`widest_tan`: the tangent of the half field of
-    /// view across the wider axis).
+    /// noise level and seed.
     fn noise_degradation(
         intrinsics: &Intrinsics,
         ref_from_cam: &Isometry3<f64>,
         sigma: f64,
         seed: u64,
-        widest_tan: f64,
     ) -> Result<(), TestCaseError> {
+        let widest_tan = widest_half_fov_tan(intrinsics);
         let clean = Raymap::from_camera(intrinsics, ref_from_cam);
         let errors = |scale: f64, draw: u64| {
             let noisy = noisy_raymap(&clean, scale * sigma, seed.wrapping_add(draw));
@@ -865,14 +870,11 @@ mod tests {
             -0.289_095_409_591_308_4,
         ));
         let ref_from_cam = Isometry3::from_parts(Translation3::identity(), rotation);
-        let widest_tan = (intrinsics.width as f64 / 2.0 / intrinsics.fx)
-            .max(intrinsics.height as f64 / 2.0 / intrinsics.fy);
         noise_degradation(
             &intrinsics,
             &ref_from_cam,
             0.002_327_790_341_234_441,
             10_241_722_817_037_914_185,
-            widest_tan,
         )
         .unwrap();
     }
@@ -915,10 +917,8 @@ mod tests {
             // Up to about 110 degrees across the wider axis: beyond that the
             // edge rays are so oblique that the second-order (σ²) bias of the
             // pinhole ratios outgrows the linear error at the larger noise.
-            let widest_tan = (intrinsics.width as f64 / 2.0 / intrinsics.fx)
-                .max(intrinsics.height as f64 / 2.0 / intrinsics.fy);
-            prop_assume!(widest_tan < 1.5);
-            noise_degradation(&intrinsics, &ref_from_cam, sigma, seed, widest_tan)?;
+            prop_assume!(widest_half_fov_tan(&intrinsics) < 1.5);
+            noise_degradation(&intrinsics, &ref_from_cam, sigma, seed)?;
         }
     }
 }
