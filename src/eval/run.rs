@@ -132,12 +132,32 @@ pub struct HeldOutLog {
     pub role: LogRole,
 }
 
-/// The fixed held-out set, seeds 0..13: four 5-camera logs for the pose and
-/// pointmap tables (and discovery), and three 1-, 3- and 7-camera logs each
-/// for rig discovery, each [`HELD_OUT_DURATION_S`] at [`HELD_OUT_FPS`].
-/// Seeds 7..13 (two more logs per discovery rig) came later than 0..7, so
-/// that a rig-ID percentage rests on more than one window; the earlier logs
-/// are unchanged.
+/// The first speed-spread held-out log's synth seed (the others follow).
+pub const SPEED_SPREAD_FIRST_SEED: u64 = 110;
+
+/// Cruise speeds of the speed-spread held-out logs: the midpoints of eight
+/// equal parts of the training sampler's range
+/// ([`crate::train::sample::TRAINING_CRUISE_SPEED_MPS`], 3-15 m/s).
+pub fn speed_spread_speeds_mps() -> [f64; 8] {
+    let (low, high) = crate::train::sample::TRAINING_CRUISE_SPEED_MPS;
+    std::array::from_fn(|i| low + (high - low) * (i as f64 + 0.5) / 8.0)
+}
+
+/// The fixed held-out set:
+/// - seeds 0..4: four 5-camera logs at the synth default cruise speed
+///   (10 m/s) for the pose and pointmap tables (and discovery);
+/// - seeds 4..13: three 1-, 3- and 7-camera logs each for rig discovery;
+/// - seeds 110..118: eight more 5-camera logs for every table, each at its
+///   own cruise speed from [`speed_spread_speeds_mps`], the four trajectory
+///   kinds twice over.
+///
+/// Each is [`HELD_OUT_DURATION_S`] at [`HELD_OUT_FPS`]. Seeds 7..13 (two
+/// more logs per discovery rig) came later than 0..7, so that a rig-ID
+/// percentage rests on more than one window. Seeds 110..118 came on
+/// 2026-12-24: the first four drive at one speed, 10 m/s, within a quarter
+/// of the no-image straight-ahead reference's, so the reference could not
+/// tell a model that measures the motion from one that guesses it. The
+/// earlier logs are unchanged.
 pub fn held_out_set() -> Vec<HeldOutLog> {
     let both = LogRole::EVERY;
     let discovery = LogRole {
@@ -165,23 +185,39 @@ pub fn held_out_set() -> Vec<HeldOutLog> {
     ] {
         logs.push((rig, trajectory, discovery));
     }
-    logs.into_iter()
+    let held_out = |seed: u64, rig: RigPreset, trajectory: TrajectoryKind, speed_mps: f64| {
+        SynthConfig {
+            rig,
+            seed,
+            duration_s: HELD_OUT_DURATION_S,
+            fps: HELD_OUT_FPS,
+            trajectory,
+            speed_mps,
+            // One lidar scan per timestep for the pointmap ground truth.
+            lidar_hz: HELD_OUT_FPS,
+            ..SynthConfig::default()
+        }
+    };
+    let default_speed = SynthConfig::default().speed_mps;
+    let mut set: Vec<HeldOutLog> = logs
+        .into_iter()
         .enumerate()
         .map(|(seed, (rig, trajectory, role))| HeldOutLog {
             file_name: format!("heldout-{seed}-{rig}-{trajectory}.mcap"),
-            config: SynthConfig {
-                rig,
-                seed: seed as u64,
-                duration_s: HELD_OUT_DURATION_S,
-                fps: HELD_OUT_FPS,
-                trajectory,
-                // One lidar scan per timestep for the pointmap ground truth.
-                lidar_hz: HELD_OUT_FPS,
-                ..SynthConfig::default()
-            },
+            config: held_out(seed as u64, rig, trajectory, default_speed),
             role,
         })
-        .collect()
+        .collect();
+    for (i, speed) in speed_spread_speeds_mps().into_iter().enumerate() {
+        let seed = SPEED_SPREAD_FIRST_SEED + i as u64;
+        let trajectory = five[i % five.len()];
+        set.push(HeldOutLog {
+            file_name: format!("heldout-{seed}-5cam-{trajectory}-{speed}mps.mcap"),
+            config: held_out(seed, RigPreset::Five, trajectory, speed),
+            role: both,
+        });
+    }
+    set
 }
 
 /// The held-out logs in `dir`, synthesizing the missing ones.
@@ -1353,12 +1389,13 @@ mod tests {
         seeds.dedup();
         assert_eq!(seeds.len(), set.len(), "seeds repeat");
         assert!(seeds.iter().all(|&s| s < TRAINING_MIN_SEED));
-        // Tests look logs up by rig and trajectory: each pair once.
+        // Tests look logs up by rig, trajectory and speed: each once.
         for (i, a) in set.iter().enumerate() {
             for b in &set[i + 1..] {
                 assert!(
-                    (a.config.rig, a.config.trajectory) != (b.config.rig, b.config.trajectory),
-                    "{} and {} share rig and trajectory",
+                    (a.config.rig, a.config.trajectory, a.config.speed_mps)
+                        != (b.config.rig, b.config.trajectory, b.config.speed_mps),
+                    "{} and {} share rig, trajectory and speed",
                     a.file_name,
                     b.file_name
                 );
@@ -1372,8 +1409,32 @@ mod tests {
         for rig in [RigPreset::Mono, RigPreset::Front3, RigPreset::Seven] {
             assert_eq!(discovery_logs(rig), 3, "{rig}");
         }
-        assert_eq!(set.iter().filter(|l| l.role.pose).count(), 4);
+        assert_eq!(set.iter().filter(|l| l.role.pose).count(), 12);
         // The first seven are the original set, unchanged in name.
         assert_eq!(set[6].file_name, "heldout-6-7cam-curve.mcap");
+        // The speed-spread logs cover the training speeds evenly: their
+        // mean is the sampler's mean cruise, and each trajectory kind
+        // drives once in the slower half and once in the faster.
+        let spread: Vec<&HeldOutLog> = set
+            .iter()
+            .filter(|l| l.config.seed >= SPEED_SPREAD_FIRST_SEED)
+            .collect();
+        assert_eq!(spread.len(), 8);
+        let (low, high) = crate::train::sample::TRAINING_CRUISE_SPEED_MPS;
+        let mean = spread.iter().map(|l| l.config.speed_mps).sum::<f64>() / 8.0;
+        assert!((mean - 0.5 * (low + high)).abs() < 1e-9, "{mean}");
+        assert!(spread
+            .iter()
+            .all(|l| l.config.speed_mps > low && l.config.speed_mps < high));
+        for kind in TrajectoryKind::ALL {
+            let speeds: Vec<f64> = spread
+                .iter()
+                .filter(|l| l.config.trajectory == kind)
+                .map(|l| l.config.speed_mps)
+                .collect();
+            assert_eq!(speeds.len(), 2, "{kind}");
+            assert!(speeds[0] < 0.5 * (low + high) && speeds[1] > 0.5 * (low + high));
+        }
+        assert_eq!(spread[0].file_name, "heldout-110-5cam-curve-3.75mps.mcap");
     }
 }
