@@ -875,6 +875,12 @@ fn run(cli: Cli) -> Result<()> {
                     run.turned_windows
                 );
             }
+            if run.turn_steps > 0 {
+                println!(
+                    "turns between timesteps: {} of {} step(s) set by their images",
+                    run.turn_steps_set, run.turn_steps
+                );
+            }
             if run.refined_windows > 0 {
                 println!(
                     "poses of {} metadata-free window(s) refined by their images: {} frame(s) moved",

@@ -276,6 +276,13 @@ fn ego_length_from_the_images_or_the_road_stretches_calibrated_windows_and_says_
         ground_record["road_steps_set"],
         format!("{}/{}", ground.road_steps_set, ground.road_steps)
     );
+    // A 10 Hz log's steps are too short for each one's own turn
+    // (`photometric::MIN_TURN_STEP_S`): the window's one rate serves them.
+    for (report, record) in [(&ground, &ground_record), (&by_gain, &gain_record)] {
+        assert!(report.turned_windows > 0);
+        assert_eq!(report.turn_steps, 0);
+        assert_eq!(record["turn_steps_set"], "0/0");
+    }
     assert_eq!(images.road_steps, 0, "the model's depth does not set steps");
     assert_eq!(by_gain.road_steps, 0);
     // A road 5 m above the base frame puts every camera under it: no road
@@ -462,4 +469,59 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
             }
         }
     }
+}
+
+/// With calibration and timesteps 0.5 s apart, `process` turns each step
+/// between timesteps on its own (`photometric::best_step_turns`), says so,
+/// and records it; `--pose-refinement off` does not.
+#[test]
+fn calibrated_windows_of_a_2_hz_log_get_each_steps_turn_unless_refinement_is_off() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 3.0,
+        fps: 2.0,
+        lidar_hz: 0.0,
+        trajectory: rig3r::synth::TrajectoryKind::LaneChange,
+        ..Default::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let run = |extra: &[&str], name: &str| {
+        let report_path = dir.path().join(format!("{name}.json"));
+        let output_path = dir.path().join(format!("{name}.mcap"));
+        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+            .arg("process")
+            .arg(&input)
+            .arg("-o")
+            .arg(&output_path)
+            .args(extra)
+            .arg("--report")
+            .arg(&report_path)
+            .output()
+            .expect("run rig3r process");
+        assert!(
+            output.status.success(),
+            "{}",
+            String::from_utf8_lossy(&output.stderr)
+        );
+        let report: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
+        let stdout = String::from_utf8_lossy(&output.stdout).to_string();
+        (report, mcap_metadata(&output_path, "rig3r.run"), stdout)
+    };
+    let (turned, record, stdout) = run(&[], "turned");
+    let windows = turned["windows"].as_u64().unwrap();
+    let (steps, set) = (
+        turned["turn_steps"].as_u64().unwrap(),
+        turned["turn_steps_set"].as_u64().unwrap(),
+    );
+    // Every window has at least two timesteps; most headings settle.
+    assert!(windows > 0 && steps >= windows, "{turned}");
+    assert!(2 * set >= steps, "{set} of {steps} turns set");
+    assert_eq!(record["turn_steps_set"], format!("{set}/{steps}"));
+    assert!(stdout.contains("turns between timesteps"), "{stdout}");
+    let (off, off_record, stdout) = run(&["--pose-refinement", "off"], "off");
+    assert_eq!(off["turn_steps"].as_u64(), Some(0));
+    assert_eq!(off_record["turn_steps_set"], "0/0");
+    assert!(!stdout.contains("turns between timesteps"), "{stdout}");
 }

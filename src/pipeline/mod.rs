@@ -234,6 +234,10 @@ pub struct ProcessReport {
     /// whose own length the road's images were asked for, and those they set.
     pub road_steps: usize,
     pub road_steps_set: usize,
+    /// Steps between timesteps of turned windows whose own turn the images
+    /// were asked for, and those they set.
+    pub turn_steps: usize,
+    pub turn_steps_set: usize,
     /// Calibrated windows whose rig the images turned (`--pose-refinement
     /// images`), and the median of their yaw rates' sizes (deg/s).
     pub turned_windows: usize,
@@ -606,6 +610,8 @@ pub fn process_scanned_with_sink(
         base_is_vehicle: options.self_calibration.is_none(),
         road_steps: 0,
         road_steps_set: 0,
+        turn_steps: 0,
+        turn_steps_set: 0,
         photometric_stretches: Vec::new(),
         ground_depth_scales: Vec::new(),
         yaw_rates: Vec::new(),
@@ -760,6 +766,8 @@ pub fn process_scanned_with_sink(
         ),
         road_steps: state.road_steps,
         road_steps_set: state.road_steps_set,
+        turn_steps: state.turn_steps,
+        turn_steps_set: state.turn_steps_set,
         turned_windows: state.yaw_rates.len(),
         yaw_rate_median_deg_s: crate::util::stats::median(
             state.yaw_rates.iter().map(|rate| rate.abs().to_degrees()),
@@ -922,6 +930,10 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             format!("{}/{}", report.road_steps_set, report.road_steps),
         ),
         (
+            "turn_steps_set".to_string(),
+            format!("{}/{}", report.turn_steps_set, report.turn_steps),
+        ),
+        (
             "pose_refinement".to_string(),
             match report.pose_refinement {
                 PoseRefinement::Off => "off",
@@ -974,6 +986,10 @@ struct RunState {
     /// Steps between timesteps the road's images searched, and set.
     road_steps: usize,
     road_steps_set: usize,
+    /// Steps between timesteps of turned windows the images searched for their
+    /// own turn, and set.
+    turn_steps: usize,
+    turn_steps_set: usize,
     /// Per calibrated window whose trajectory length the images chose, that stretch.
     photometric_stretches: Vec<f64>,
     /// Per window whose points the road scaled (`EgoLength::Ground`), the factor.
@@ -1118,6 +1134,8 @@ impl RunState {
             self.yaw_rates.extend(fused.yaw_rate);
             self.road_steps += fused.steps_searched;
             self.road_steps_set += fused.steps_set;
+            self.turn_steps += fused.turn_steps_searched;
+            self.turn_steps_set += fused.turn_steps_set;
             // The turn and the steps are refinements by the images: their time leaves this
             // stage's clock.
             times.refine_s += fused.search_s;

@@ -389,6 +389,80 @@ pub fn best_step_factors(
     (factors, set.iter().filter(|&&s| s).count())
 }
 
+/// The shortest step (seconds) whose heading [`best_step_turns`] searches:
+/// one on which the fastest yaw rate tried turns the rig by at least one
+/// step of the turn's coarse grid (0.13 s). A 10 Hz log's steps are shorter;
+/// the window's one rate serves them (searching them anyway cost the
+/// 10 Hz logs 0.2 points, docs/design-notes.md, "Each step's turn").
+pub const MIN_TURN_STEP_S: f64 = YAW_COARSE_TURN / MAX_YAW_RATE;
+
+/// Each step's own turn about the vertical: `poses_at(turns)` poses the
+/// window with the heading changed by `turns[k]` radians over the step
+/// between timesteps k - 1 and k (0 everywhere is the trajectory as it is;
+/// the timestep `anchor` stays), and `durations[k]` is that step's seconds.
+/// The search is over each timestep's heading, one at a time outwards from
+/// the anchor, [`STEP_ROUNDS`] times over, each by [`best_yaw_rate`]'s
+/// search over the duration of the step that leads to it from the anchor's
+/// side: a heading changes how that timestep's frames agree with the
+/// others, where a step's turn would swing every timestep beyond it too
+/// and settle more slowly. A heading whose search does not settle stays,
+/// as does one whose step is shorter than [`MIN_TURN_STEP_S`]. Returns
+/// `durations.len()` turns and how many timesteps the images set (the
+/// anchor's is never searched).
+pub fn best_step_turns(
+    poses_at: impl Fn(&[f64]) -> PosedFrames + Sync,
+    views: &[Option<PhotoView>],
+    durations: &[f64],
+    anchor: usize,
+) -> (Vec<f64>, usize) {
+    let timesteps = durations.len();
+    let turns_of = |headings: &[f64]| -> Vec<f64> {
+        (0..headings.len())
+            .map(|k| {
+                if k == 0 {
+                    0.0
+                } else {
+                    headings[k] - headings[k - 1]
+                }
+            })
+            .collect()
+    };
+    let mut headings = vec![0.0; timesteps];
+    if anchor >= timesteps {
+        return (turns_of(&headings), 0);
+    }
+    let mut set = vec![false; timesteps];
+    let order: Vec<usize> = (anchor + 1..timesteps).chain((0..anchor).rev()).collect();
+    for _ in 0..STEP_ROUNDS {
+        for &k in &order {
+            // The step between timestep k and its neighbour towards the anchor.
+            let duration = if k > anchor {
+                durations[k]
+            } else {
+                durations[k + 1]
+            };
+            if duration < MIN_TURN_STEP_S {
+                continue;
+            }
+            let found = best_yaw_rate(
+                |rate| {
+                    let mut trial = headings.clone();
+                    trial[k] += rate * duration;
+                    poses_at(&turns_of(&trial))
+                },
+                views,
+                duration,
+            );
+            tracing::debug!("photometric timestep {k} heading rate {found:?}");
+            if let Some(rate) = found {
+                headings[k] += rate * duration;
+                set[k] = true;
+            }
+        }
+    }
+    (turns_of(&headings), set.iter().filter(|&&s| s).count())
+}
+
 /// How far [`refine_groups`] searches around each group's poses.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSearch {
@@ -897,6 +971,40 @@ mod tests {
         }
         let rate = yaw_rate_for(0.0).expect("a clear minimum");
         assert!(rate.abs() < 0.01, "straight: {rate}");
+    }
+
+    #[test]
+    fn each_step_of_a_lane_change_gets_its_own_turn_from_the_images() {
+        // Frames 1.2 m apart along the wall, 0.5 s apart, whose heading turns
+        // one way and back (no single yaw rate fits); the "model" poses them
+        // at the right centres without a turn, the anchor first.
+        let up = -Vector3::y();
+        let true_turns = [0.0, 0.1, 0.05, -0.12];
+        let at = |turns: &[f64], k: usize| {
+            let heading: f64 = turns[1..=k].iter().sum();
+            Isometry3::from_parts(
+                Translation3::new(1.2 * k as f64, 0.0, 0.0),
+                UnitQuaternion::from_scaled_axis(up * heading),
+            )
+        };
+        let views: Vec<Option<PhotoView>> = (0..4)
+            .map(|k| Some(posed_wall_view(&at(&true_turns, k))))
+            .collect();
+        let (turns, set) = best_step_turns(
+            |turns| (0..4).map(|k| (k, k, at(turns, k))).collect(),
+            &views,
+            &[0.0, 0.5, 0.5, 0.5],
+            0,
+        );
+        assert_eq!(set, 3);
+        // Each timestep's heading within 0.015 rad (0.9 deg; the one-rate
+        // search above is within 0.01 rad/s, 0.015 rad over its 1.5 s).
+        for k in 1..4 {
+            let heading: f64 = turns[1..=k].iter().sum();
+            let truth: f64 = true_turns[1..=k].iter().sum();
+            assert!((heading - truth).abs() < 0.015, "timestep {k}: {turns:?}");
+        }
+        assert_eq!(turns[0], 0.0);
     }
 
     #[test]

@@ -17,8 +17,8 @@ use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
 use super::photometric::{
-    best_step_factors, best_stretch, best_yaw_rate, window_frame, PhotoView, PosedFrames,
-    GROUND_CAMERA_HEIGHT_M,
+    best_step_factors, best_step_turns, best_stretch, best_yaw_rate, window_frame, PhotoView,
+    PosedFrames, GROUND_CAMERA_HEIGHT_M, MIN_TURN_STEP_S,
 };
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
@@ -40,7 +40,9 @@ use super::photometric::{
 /// turned about it at the yaw rate whose images agree best through the
 /// model's depth (`photometric::best_yaw_rate`): the small models' rigs
 /// barely turn between timesteps, on a curve too (docs/design-notes.md,
-/// "The rig's turn from the images").
+/// "The rig's turn from the images"). After the length, each step between
+/// timesteps gets its own turn the same way (`photometric::best_step_turns`:
+/// a lane change turns one way and back).
 pub fn fuse_rig_timesteps(
     cameras: &mut WindowCameras,
     window: &RigWindow,
@@ -366,6 +368,41 @@ fn place_from_rig(
         groups = with_step_factors(&groups, anchor_group, &factors);
         steps_set = set;
     }
+    // Then each step's own turn, outwards from the anchor (turn k is the
+    // heading's change over the step between timesteps k - 1 and k): a lane
+    // change turns one way and back within one window, which no single yaw
+    // rate follows. The turn's own views: rotations hardly depend on depth.
+    let mut turn_steps_searched = 0;
+    let mut turn_steps_set = 0;
+    if let Some((up, turn_views)) = turn.filter(|_| groups.len() > 1) {
+        let durations: Vec<f64> = (0..groups.len())
+            .map(|k| match k {
+                0 => 0.0,
+                _ => groups[k].time - groups[k - 1].time,
+            })
+            .collect();
+        let (turns, set) = best_step_turns(
+            |turns| {
+                stretched_poses(
+                    &with_step_turns(&groups, anchor_group, &up, turns),
+                    anchor,
+                    stretch,
+                )
+            },
+            turn_views,
+            &durations,
+            anchor_group,
+        );
+        if set > 0 {
+            groups = with_step_turns(&groups, anchor_group, &up, &turns);
+        }
+        turn_steps_searched = durations
+            .iter()
+            .skip(1)
+            .filter(|&&d| d >= MIN_TURN_STEP_S)
+            .count();
+        turn_steps_set = set;
+    }
     let search_s = turn_s + steps_clock.elapsed().as_secs_f64();
     let poses = stretched_poses(&groups, anchor, stretch);
     for (_, index, ref_from_cam) in &poses {
@@ -379,7 +416,76 @@ fn place_from_rig(
         search_s,
         steps_searched,
         steps_set,
+        turn_steps_searched,
+        turn_steps_set,
     }
+}
+
+/// `groups` with the heading changed by `turns[k]` radians about `up` over
+/// the step between timesteps k - 1 and k (missing ones are 0): the anchor
+/// stays, each timestep's rig turns by the turns of the steps between it and
+/// the anchor, and each step by the turn at its middle (the timestep before
+/// it plus half its own), so that the motion keeps its direction in the rig.
+/// Velocities are taken again from the new positions, and the rate of the
+/// heading's change is added to each timestep's angular velocity.
+fn with_step_turns(
+    groups: &[RigTimestep],
+    anchor: usize,
+    up: &Vector3<f64>,
+    turns: &[f64],
+) -> Vec<RigTimestep> {
+    let turn = |k: usize| turns.get(k).copied().unwrap_or(0.0);
+    let n = groups.len();
+    // The heading's change at each timestep, from the anchor's.
+    let mut heading = vec![0.0; n];
+    for k in anchor + 1..n {
+        heading[k] = heading[k - 1] + turn(k);
+    }
+    for j in (0..anchor.min(n)).rev() {
+        heading[j] = heading[j + 1] - turn(j + 1);
+    }
+    let about_up = |angle: f64| UnitQuaternion::from_scaled_axis(up * angle);
+    let mut turned = groups.to_vec();
+    rebuild_steps(groups, &mut turned, anchor, |j, k, step| {
+        about_up(0.5 * (heading[j] + heading[k])) * step
+    });
+    for (group, &angle) in turned.iter_mut().zip(&heading) {
+        group.rotation = about_up(angle) * group.rotation;
+    }
+    let rates: Vec<(Vector3<f64>, f64)> = (0..n)
+        .map(|k| {
+            let (velocity, _) = rig_velocity(&turned, k);
+            (velocity, heading_rate(groups, &heading, k))
+        })
+        .collect();
+    for (group, (velocity, rate)) in turned.iter_mut().zip(rates) {
+        group.velocity = velocity;
+        // omega is in the rig's frame.
+        group.omega += group.rotation.inverse() * (up * rate);
+    }
+    turned
+}
+
+/// The derivative at timestep k of `heading` over the groups' times, by the
+/// stencil `rig_velocity` uses; 0 where it has none.
+fn heading_rate(groups: &[RigTimestep], heading: &[f64], k: usize) -> f64 {
+    let n = groups.len();
+    let stencil: Vec<usize> = match n {
+        0 | 1 => return 0.0,
+        2 => vec![0, 1],
+        _ => {
+            let first = k.saturating_sub(1).min(n - 3);
+            vec![first, first + 1, first + 2]
+        }
+    };
+    let times: Vec<f64> = stencil.iter().map(|&j| groups[j].time).collect();
+    derivative_weights(&times, groups[k].time).map_or(0.0, |weights| {
+        stencil
+            .iter()
+            .zip(weights)
+            .map(|(&j, w)| heading[j] * w)
+            .sum()
+    })
 }
 
 /// `groups` with the step between timesteps k - 1 and k scaled by
@@ -420,6 +526,10 @@ pub struct Placement {
     /// and those they set (the rest keep the window's stretch).
     pub steps_searched: usize,
     pub steps_set: usize,
+    /// Steps between timesteps whose own turn the images were asked for
+    /// (`photometric::best_step_turns`), and those they set.
+    pub turn_steps_searched: usize,
+    pub turn_steps_set: usize,
 }
 
 /// `groups` turned about `up` (the window frame's vertical) at `rate` rad/s
@@ -777,6 +887,56 @@ mod tests {
         // No turn leaves the trajectory as it was.
         for (a, b) in turned_groups(&groups, 1, &up, 0.0).iter().zip(&groups) {
             assert!((a.position - b.position).norm() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn turns_per_step_at_one_rate_are_the_turned_trajectory_and_follow_a_lane_change() {
+        // As above: four timesteps 0.5 s apart along +x, the anchor second.
+        let groups: Vec<RigTimestep> = (0..4)
+            .map(|k| RigTimestep {
+                members: Vec::new(),
+                estimates: Vec::new(),
+                rotation: UnitQuaternion::identity(),
+                time: 0.5 * k as f64,
+                position: Vector3::new(5.0 * k as f64, 0.0, 0.0),
+                velocity: Vector3::new(10.0, 0.0, 0.0),
+                omega: Vector3::zeros(),
+            })
+            .collect();
+        let up = Vector3::z();
+        // Each step turned by the rate times its duration is the turn at that rate.
+        let rate = 0.3;
+        let per_step = with_step_turns(&groups, 1, &up, &[0.0, 0.15, 0.15, 0.15]);
+        let at_rate = turned_groups(&groups, 1, &up, rate);
+        for (k, (a, b)) in per_step.iter().zip(&at_rate).enumerate() {
+            assert!((a.position - b.position).norm() < 1e-9, "timestep {k}");
+            assert!(a.rotation.angle_to(&b.rotation) < 1e-12, "timestep {k}");
+            assert!((a.omega - b.omega).norm() < 1e-9, "timestep {k}");
+            // The velocity is taken again from the turned positions.
+            assert!((a.velocity - b.velocity).norm() < 0.1, "timestep {k}");
+        }
+        // One way and back, as in a lane change: the headings add up from the
+        // anchor (backwards too) and each step points along its middle heading.
+        let turns = [0.0, 0.2, -0.1, -0.1];
+        let changed = with_step_turns(&groups, 1, &up, &turns);
+        let headings = [-0.2, 0.0, -0.1, -0.2];
+        for (k, group) in changed.iter().enumerate() {
+            let expected = UnitQuaternion::from_scaled_axis(up * headings[k]);
+            assert!(group.rotation.angle_to(&expected) < 1e-12, "timestep {k}");
+        }
+        assert!((changed[1].position - groups[1].position).norm() < 1e-12);
+        for k in 1..4 {
+            let step = changed[k].position - changed[k - 1].position;
+            let middle = 0.5 * (headings[k] + headings[k - 1]);
+            let heading = UnitQuaternion::from_scaled_axis(up * middle) * Vector3::x();
+            assert!((step - heading * 5.0).norm() < 1e-9, "step {k}: {step:?}");
+        }
+        // No turns leave the trajectory as it was.
+        for (a, b) in with_step_turns(&groups, 1, &up, &[]).iter().zip(&groups) {
+            assert!((a.position - b.position).norm() < 1e-12);
+            assert!(a.rotation.angle_to(&b.rotation) < 1e-12);
+            assert!((a.omega - b.omega).norm() < 1e-12);
         }
     }
 
