@@ -150,6 +150,41 @@ fn mcap_metadata(path: &Path, name: &str) -> std::collections::BTreeMap<String, 
         .metadata
 }
 
+/// `rig3r process INPUT -o DIR/NAME.mcap EXTRA --report DIR/NAME.json`,
+/// which must succeed: the report, the output's `rig3r.run` record and stdout.
+fn process_cli(
+    input: &Path,
+    dir: &Path,
+    extra: &[&str],
+    name: &str,
+) -> (
+    serde_json::Value,
+    std::collections::BTreeMap<String, String>,
+    String,
+) {
+    let report_path = dir.join(format!("{name}.json"));
+    let output_path = dir.join(format!("{name}.mcap"));
+    let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
+        .arg("process")
+        .arg(input)
+        .arg("-o")
+        .arg(&output_path)
+        .args(extra)
+        .arg("--report")
+        .arg(&report_path)
+        .output()
+        .expect("run rig3r process");
+    assert!(
+        output.status.success(),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let report: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
+    let stdout = String::from_utf8_lossy(&output.stdout).to_string();
+    (report, mcap_metadata(&output_path, "rig3r.run"), stdout)
+}
+
 #[test]
 fn shipped_model_runs_the_main_job_on_the_sample_log_prefix() {
     let model =
@@ -305,29 +340,7 @@ fn metadata_free_windows_are_refined_by_their_images_unless_turned_off() {
         ..Default::default()
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let run = |extra: &[&str], name: &str| {
-        let report_path = dir.path().join(format!("{name}.json"));
-        let output_path = dir.path().join(format!("{name}.mcap"));
-        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
-            .arg("process")
-            .arg(&input)
-            .arg("-o")
-            .arg(&output_path)
-            .args(extra)
-            .arg("--report")
-            .arg(&report_path)
-            .output()
-            .expect("run rig3r process");
-        assert!(
-            output.status.success(),
-            "{}",
-            String::from_utf8_lossy(&output.stderr)
-        );
-        let report: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
-        let stdout = String::from_utf8_lossy(&output.stdout).to_string();
-        (report, mcap_metadata(&output_path, "rig3r.run"), stdout)
-    };
+    let run = |extra: &[&str], name: &str| process_cli(&input, dir.path(), extra, name);
     let (refined, refined_record, stdout) = run(&["--metadata", "none"], "refined");
     let windows = refined["windows"].as_u64().unwrap();
     assert!(windows > 0);
@@ -486,29 +499,7 @@ fn calibrated_windows_of_a_2_hz_log_get_each_steps_turn_unless_refinement_is_off
         ..Default::default()
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let run = |extra: &[&str], name: &str| {
-        let report_path = dir.path().join(format!("{name}.json"));
-        let output_path = dir.path().join(format!("{name}.mcap"));
-        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
-            .arg("process")
-            .arg(&input)
-            .arg("-o")
-            .arg(&output_path)
-            .args(extra)
-            .arg("--report")
-            .arg(&report_path)
-            .output()
-            .expect("run rig3r process");
-        assert!(
-            output.status.success(),
-            "{}",
-            String::from_utf8_lossy(&output.stderr)
-        );
-        let report: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&report_path).unwrap()).unwrap();
-        let stdout = String::from_utf8_lossy(&output.stdout).to_string();
-        (report, mcap_metadata(&output_path, "rig3r.run"), stdout)
-    };
+    let run = |extra: &[&str], name: &str| process_cli(&input, dir.path(), extra, name);
     let (turned, record, stdout) = run(&[], "turned");
     let windows = turned["windows"].as_u64().unwrap();
     let (steps, set) = (

@@ -368,10 +368,10 @@ fn place_from_rig(
         groups = with_step_factors(&groups, anchor_group, &factors);
         steps_set = set;
     }
-    // Then each step's own turn, outwards from the anchor (turn k is the
-    // heading's change over the step between timesteps k - 1 and k): a lane
-    // change turns one way and back within one window, which no single yaw
-    // rate follows. The turn's own views: rotations hardly depend on depth.
+    // Then each step's own turn (turn k is the heading's change over the step
+    // between timesteps k - 1 and k), searched as each timestep's heading: a
+    // lane change turns one way and back within one window, which no single
+    // yaw rate follows. The turn's own views: rotations hardly depend on depth.
     let mut turn_steps_searched = 0;
     let mut turn_steps_set = 0;
     if let Some((up, turn_views)) = turn.filter(|_| groups.len() > 1) {
@@ -469,9 +469,22 @@ fn with_step_turns(
 /// The derivative at timestep k of `heading` over the groups' times, by the
 /// stencil `rig_velocity` uses; 0 where it has none.
 fn heading_rate(groups: &[RigTimestep], heading: &[f64], k: usize) -> f64 {
+    derivative_stencil(groups, k).map_or(0.0, |(stencil, weights)| {
+        stencil
+            .iter()
+            .zip(weights)
+            .map(|(&j, w)| heading[j] * w)
+            .sum()
+    })
+}
+
+/// The timesteps and weights of the derivative at timestep k: the quadratic
+/// through three neighbouring timesteps (centred inside, one-sided at the
+/// ends), linear with two; None with fewer or with coinciding times.
+fn derivative_stencil(groups: &[RigTimestep], k: usize) -> Option<(Vec<usize>, Vec<f64>)> {
     let n = groups.len();
     let stencil: Vec<usize> = match n {
-        0 | 1 => return 0.0,
+        0 | 1 => return None,
         2 => vec![0, 1],
         _ => {
             let first = k.saturating_sub(1).min(n - 3);
@@ -479,13 +492,8 @@ fn heading_rate(groups: &[RigTimestep], heading: &[f64], k: usize) -> f64 {
         }
     };
     let times: Vec<f64> = stencil.iter().map(|&j| groups[j].time).collect();
-    derivative_weights(&times, groups[k].time).map_or(0.0, |weights| {
-        stencil
-            .iter()
-            .zip(weights)
-            .map(|(&j, w)| heading[j] * w)
-            .sum()
-    })
+    let weights = derivative_weights(&times, groups[k].time)?;
+    Some((stencil, weights))
 }
 
 /// `groups` with the step between timesteps k - 1 and k scaled by
@@ -596,17 +604,7 @@ pub(super) fn move_frame(frame: &mut DecodedFrame, ref_from_cam: Isometry3<f64>)
 /// fusion. Rotations are differentiated in the tangent space at `k`:
 /// `R_j = R_k exp(phi_j)`, so `R(t) ~ R_k exp(omega (t - t_k))`.
 fn rig_velocity(groups: &[RigTimestep], k: usize) -> (Vector3<f64>, Vector3<f64>) {
-    let n = groups.len();
-    let stencil: Vec<usize> = match n {
-        0 | 1 => return (Vector3::zeros(), Vector3::zeros()),
-        2 => vec![0, 1],
-        _ => {
-            let first = k.saturating_sub(1).min(n - 3);
-            vec![first, first + 1, first + 2]
-        }
-    };
-    let times: Vec<f64> = stencil.iter().map(|&j| groups[j].time).collect();
-    let Some(weights) = derivative_weights(&times, groups[k].time) else {
+    let Some((stencil, weights)) = derivative_stencil(groups, k) else {
         return (Vector3::zeros(), Vector3::zeros());
     };
     let mut velocity = Vector3::zeros();
@@ -850,11 +848,9 @@ mod tests {
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
     }
 
-    #[test]
-    fn a_turned_trajectory_keeps_its_anchor_and_the_motion_along_the_rig() {
-        // Four timesteps 0.5 s apart driving along +x without turning; the
-        // anchor is the second. Turned at 0.3 rad/s about +z.
-        let groups: Vec<RigTimestep> = (0..4)
+    /// Four timesteps 0.5 s apart driving along +x at 10 m/s without turning.
+    fn straight_at_10_m_s() -> Vec<RigTimestep> {
+        (0..4)
             .map(|k| RigTimestep {
                 members: Vec::new(),
                 estimates: Vec::new(),
@@ -864,7 +860,14 @@ mod tests {
                 velocity: Vector3::new(10.0, 0.0, 0.0),
                 omega: Vector3::zeros(),
             })
-            .collect();
+            .collect()
+    }
+
+    #[test]
+    fn a_turned_trajectory_keeps_its_anchor_and_the_motion_along_the_rig() {
+        // Four timesteps 0.5 s apart driving along +x without turning; the
+        // anchor is the second. Turned at 0.3 rad/s about +z.
+        let groups = straight_at_10_m_s();
         let up = Vector3::z();
         let turned = turned_groups(&groups, 1, &up, 0.3);
         assert!((turned[1].position - groups[1].position).norm() < 1e-12);
@@ -893,17 +896,7 @@ mod tests {
     #[test]
     fn turns_per_step_at_one_rate_are_the_turned_trajectory_and_follow_a_lane_change() {
         // As above: four timesteps 0.5 s apart along +x, the anchor second.
-        let groups: Vec<RigTimestep> = (0..4)
-            .map(|k| RigTimestep {
-                members: Vec::new(),
-                estimates: Vec::new(),
-                rotation: UnitQuaternion::identity(),
-                time: 0.5 * k as f64,
-                position: Vector3::new(5.0 * k as f64, 0.0, 0.0),
-                velocity: Vector3::new(10.0, 0.0, 0.0),
-                omega: Vector3::zeros(),
-            })
-            .collect();
+        let groups = straight_at_10_m_s();
         let up = Vector3::z();
         // Each step turned by the rate times its duration is the turn at that rate.
         let rate = 0.3;
