@@ -405,24 +405,7 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         (&mono_bare, &[], "default", "all"),
     ];
     for (index, (log, extra, expected_model, expected_metadata)) in cases.into_iter().enumerate() {
-        let report_path = dir.path().join(format!("report-{index}.json"));
-        let output = std::process::Command::new(env!("CARGO_BIN_EXE_rig3r"))
-            .arg("process")
-            .arg(log)
-            .arg("-o")
-            .arg(dir.path().join(format!("out-{index}.mcap")))
-            .args(extra)
-            .arg("--report")
-            .arg(&report_path)
-            .output()
-            .expect("run rig3r process");
-        assert!(
-            output.status.success(),
-            "{}",
-            String::from_utf8_lossy(&output.stderr)
-        );
-        let report: serde_json::Value =
-            serde_json::from_slice(&std::fs::read(&report_path).expect("report")).expect("json");
+        let (report, _, stdout) = process_cli(log, dir.path(), extra, &format!("out-{index}"));
         let expected = models.join(expected_model).display().to_string();
         assert_eq!(report["model"], expected.as_str(), "case {index}");
         assert_eq!(report["metadata"], expected_metadata, "case {index}");
@@ -464,7 +447,6 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         assert!(!no_road || two_pass, "case {index}: {}", report["warnings"]);
         // The calibration audit is printed per camera where the log has a calibration (with
         // --self-calibrate it is the discovery pass's estimate that is audited).
-        let stdout = String::from_utf8_lossy(&output.stdout);
         let audited = stdout.contains("rig calibration from the images against the log's");
         assert_eq!(
             audited,
