@@ -62,7 +62,8 @@ enum PoseRefinementArg {
     /// depth. Windows the model saw without metadata: with a rig estimated by channel
     /// (`--metadata none`) each timestep's rig as one, else each frame's centre (rotations
     /// stay). Calibrated windows with a base frame: the fused rig turned about the vertical at
-    /// one yaw rate per window
+    /// one yaw rate per window, then each timestep's heading on its own (steps of at least
+    /// 0.13 s)
     Images,
 }
 
@@ -212,7 +213,7 @@ enum Command {
     /// Score Rig3R against the ground truth of held-out logs: the paper's pose, pointmap,
     /// metadata-ablation and rig-discovery tables.
     #[command(
-        after_help = "Examples:\n  rig3r eval --held-out heldout/   # the shipped models, as process runs them\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..13; train on seeds >= 1000."
+        after_help = "Examples:\n  rig3r eval --held-out heldout/   # the shipped models, as process runs them\n  rig3r eval --held-out heldout/ --model models/my-model\n  rig3r eval drive.mcap --ground-truth-raymaps --json\n\nThe held-out set (synthesized into DIR when missing) uses synth seeds 0..13 and 110..118; train on seeds >= 1000."
     )]
     Eval {
         /// Logs with ground truth (ego poses, extrinsics, calibration; lidar for the pointmap table).
