@@ -403,6 +403,28 @@ fn place_from_rig(
             .count();
         turn_steps_set = set;
     }
+    // Then the steps' lengths once more where headings were set: lengths
+    // searched along the window's one rate took up some of its heading
+    // error (docs/design-notes.md, "Each step's turn").
+    if turn_steps_set > 0 {
+        if let Some(road_views) = views.filter(|_| search_steps && groups.len() > 1) {
+            let (factors, set) = best_step_factors(
+                |factors| {
+                    stretched_poses(
+                        &with_step_factors(&groups, anchor_group, factors),
+                        anchor,
+                        stretch,
+                    )
+                },
+                road_views,
+                groups.len(),
+                anchor_group,
+            );
+            groups = with_step_factors(&groups, anchor_group, &factors);
+            // A step set in either pass counts; the passes report counts only.
+            steps_set = steps_set.max(set);
+        }
+    }
     let search_s = turn_s + steps_clock.elapsed().as_secs_f64();
     let poses = stretched_poses(&groups, anchor, stretch);
     for (_, index, ref_from_cam) in &poses {
