@@ -351,12 +351,14 @@ fn place_from_rig(
     // the step between timesteps k - 1 and k).
     let (mut steps_searched, mut steps_set) = (0, 0);
     let steps_clock = std::time::Instant::now();
-    if let Some(road_views) = views.filter(|_| search_steps && groups.len() > 1) {
-        steps_searched = groups.len() - 1;
+    let road_views = views.filter(|_| search_steps && groups.len() > 1);
+    // The groups with each step at the length the road's images choose, and
+    // how many steps they set.
+    let with_road_steps = |groups: &[RigTimestep], road_views: &[Option<PhotoView>]| {
         let (factors, set) = best_step_factors(
             |factors| {
                 stretched_poses(
-                    &with_step_factors(&groups, anchor_group, factors),
+                    &with_step_factors(groups, anchor_group, factors),
                     anchor,
                     stretch,
                 )
@@ -365,8 +367,11 @@ fn place_from_rig(
             groups.len(),
             anchor_group,
         );
-        groups = with_step_factors(&groups, anchor_group, &factors);
-        steps_set = set;
+        (with_step_factors(groups, anchor_group, &factors), set)
+    };
+    if let Some(road_views) = road_views {
+        steps_searched = groups.len() - 1;
+        (groups, steps_set) = with_road_steps(&groups, road_views);
     }
     // Then each step's own turn (turn k is the heading's change over the step
     // between timesteps k - 1 and k), searched as each timestep's heading: a
@@ -406,24 +411,11 @@ fn place_from_rig(
     // Then the steps' lengths once more where headings were set: lengths
     // searched along the window's one rate took up some of its heading
     // error (docs/design-notes.md, "Each step's turn").
-    if turn_steps_set > 0 {
-        if let Some(road_views) = views.filter(|_| search_steps && groups.len() > 1) {
-            let (factors, set) = best_step_factors(
-                |factors| {
-                    stretched_poses(
-                        &with_step_factors(&groups, anchor_group, factors),
-                        anchor,
-                        stretch,
-                    )
-                },
-                road_views,
-                groups.len(),
-                anchor_group,
-            );
-            groups = with_step_factors(&groups, anchor_group, &factors);
-            // A step set in either pass counts; the passes report counts only.
-            steps_set = steps_set.max(set);
-        }
+    if let Some(road_views) = road_views.filter(|_| turn_steps_set > 0) {
+        let (again, set) = with_road_steps(&groups, road_views);
+        groups = again;
+        // The report gives the pass that set more steps (each returns a count).
+        steps_set = steps_set.max(set);
     }
     let search_s = turn_s + steps_clock.elapsed().as_secs_f64();
     let poses = stretched_poses(&groups, anchor, stretch);
