@@ -34,7 +34,8 @@ enum EgoLengthArg {
     Gain,
     /// Per window, the stretch that makes its frames of different timesteps agree best in the
     /// images through the model's depth (trajectory and points agree: sharper clouds); the
-    /// gain where the images do not settle it
+    /// gain where the images do not settle it. With images and ground, steps whose cameras see
+    /// the same images again are standstills (length 0)
     Images,
     /// As images, with the depth of a flat road at z = 0 of the log's base frame instead of the
     /// model's (pixels looking down at the road only), then each step between timesteps its own
@@ -867,6 +868,12 @@ fn run(cli: Cli) -> Result<()> {
                     println!(
                         "step lengths from the road: {} of {} step(s) between timesteps set by their images",
                         run.road_steps_set, run.road_steps
+                    );
+                }
+                if run.still_steps > 0 {
+                    println!(
+                        "standstills: {} step(s) between timesteps whose images show the rig standing still",
+                        run.still_steps
                     );
                 }
             }

@@ -498,3 +498,81 @@ fn calibrated_windows_of_a_2_hz_log_get_each_steps_turn_unless_refinement_is_off
     assert_eq!(off_record["turn_steps_set"], "0/0");
     assert!(!stdout.contains("turns between timesteps"), "{stdout}");
 }
+
+/// (log time, position) of each `child` transform on `topic` (FrameTransforms).
+fn positions(path: &Path, topic: &str, child: &str) -> Vec<(u64, nalgebra::Vector3<f64>)> {
+    use prost::Message as _;
+    let bytes = std::fs::read(path).unwrap();
+    let mut found = Vec::new();
+    for message in mcap::MessageStream::new(&bytes).unwrap() {
+        let message = message.unwrap();
+        if message.channel.topic != topic {
+            continue;
+        }
+        let list = foxglove::messages::FrameTransforms::decode(&message.data[..]).unwrap();
+        for t in list
+            .transforms
+            .into_iter()
+            .filter(|t| t.child_frame_id == child)
+        {
+            let p = t.translation.unwrap();
+            found.push((message.log_time, nalgebra::Vector3::new(p.x, p.y, p.z)));
+        }
+    }
+    found
+}
+
+/// A car that waits at a light: the model moves the rig between timesteps
+/// as far as a moving one, and no stretch of its steps reaches 0, so the
+/// steps whose images show a standstill are placed at length 0
+/// (`photometric::stood_still`), says so, and records it; steps driven are
+/// not.
+#[test]
+fn a_2_hz_log_that_stops_is_written_standing_where_the_car_stood() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 7.0,
+        fps: 2.0,
+        lidar_hz: 0.0,
+        trajectory: rig3r::synth::TrajectoryKind::StopAndGo,
+        speed_mps: 8.0,
+        seed: 121,
+        ..Default::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let (report, record, stdout) = process_cli(&input, dir.path(), &[], "still");
+    let still = report["still_steps"].as_u64().unwrap();
+    assert!(still > 0, "{report}");
+    assert_eq!(record["still_steps"], still.to_string());
+    assert!(stdout.contains("standstills:"), "{stdout}");
+    let truth = positions(&input, "/tf", "base_link");
+    let truth_at = |t: u64| {
+        truth
+            .iter()
+            .min_by_key(|(s, _)| s.abs_diff(t))
+            .map(|(_, p)| *p)
+            .unwrap()
+    };
+    let written = positions(&dir.path().join("still.mcap"), "/rig3r/tf", "rig3r_rig");
+    let (mut standing, mut standing_written_still, mut driven) = (0, 0, 0);
+    for pair in written.windows(2) {
+        let ((t0, p0), (t1, p1)) = (pair[0], pair[1]);
+        let (true_step, step) = ((truth_at(t1) - truth_at(t0)).norm(), (p1 - p0).norm());
+        if true_step < 0.02 {
+            standing += 1;
+            standing_written_still += usize::from(step < 0.05);
+        } else if true_step > 1.0 {
+            driven += 1;
+            assert!(step > 0.3, "a step of {true_step:.2} m written {step:.2} m");
+        }
+    }
+    assert!(
+        standing > 0 && driven > 0,
+        "{standing} standing, {driven} driven"
+    );
+    assert!(
+        2 * standing_written_still >= standing,
+        "{standing_written_still} of {standing} standing steps written still"
+    );
+}

@@ -125,7 +125,9 @@ pub enum EgoLength {
     /// Per window, the stretch that makes frames of different timesteps
     /// agree best in the images through the model's depth
     /// (`photometric::best_stretch`); the ego gain where the images do not
-    /// settle it. The trajectory then agrees with the points (sharper
+    /// settle it. Steps between timesteps whose cameras see the same images
+    /// again stand still (length 0; `photometric::stood_still`, also with
+    /// `Ground`). The trajectory then agrees with the points (sharper
     /// clouds), but inherits the model's depth scale error: on the held-out
     /// set its poses score lower than the gain's (docs/design-notes.md).
     Images,
@@ -234,6 +236,9 @@ pub struct ProcessReport {
     /// whose own length the road's images were asked for, and those they set.
     pub road_steps: usize,
     pub road_steps_set: usize,
+    /// Steps between timesteps of calibrated windows whose images say the
+    /// rig stood still: placed at length 0.
+    pub still_steps: usize,
     /// Steps between timesteps of turned windows whose own turn the images
     /// were asked for, and those they set.
     pub turn_steps: usize,
@@ -610,6 +615,7 @@ pub fn process_scanned_with_sink(
         base_is_vehicle: options.self_calibration.is_none(),
         road_steps: 0,
         road_steps_set: 0,
+        still_steps: 0,
         turn_steps: 0,
         turn_steps_set: 0,
         photometric_stretches: Vec::new(),
@@ -766,6 +772,7 @@ pub fn process_scanned_with_sink(
         ),
         road_steps: state.road_steps,
         road_steps_set: state.road_steps_set,
+        still_steps: state.still_steps,
         turn_steps: state.turn_steps,
         turn_steps_set: state.turn_steps_set,
         turned_windows: state.yaw_rates.len(),
@@ -929,6 +936,7 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             "road_steps_set".to_string(),
             format!("{}/{}", report.road_steps_set, report.road_steps),
         ),
+        ("still_steps".to_string(), report.still_steps.to_string()),
         (
             "turn_steps_set".to_string(),
             format!("{}/{}", report.turn_steps_set, report.turn_steps),
@@ -986,6 +994,7 @@ struct RunState {
     /// Steps between timesteps the road's images searched, and set.
     road_steps: usize,
     road_steps_set: usize,
+    still_steps: usize,
     /// Steps between timesteps of turned windows the images searched for their
     /// own turn, and set.
     turn_steps: usize,
@@ -1134,6 +1143,7 @@ impl RunState {
             self.yaw_rates.extend(fused.yaw_rate);
             self.road_steps += fused.steps_searched;
             self.road_steps_set += fused.steps_set;
+            self.still_steps += fused.steps_still;
             self.turn_steps += fused.turn_steps_searched;
             self.turn_steps_set += fused.turn_steps_set;
             // The turn and the steps are refinements by the images: their time leaves this

@@ -193,6 +193,118 @@ impl PhotoView {
     }
 }
 
+/// Side (pixels at model resolution) of the square blocks in which
+/// [`unmoved_blocks`] compares two frames.
+const STILL_BLOCK: usize = 8;
+
+/// A block takes part where its grey levels (0 to 1) change by at least this
+/// much on average one pixel over: a flat block (sky, a blank wall) looks
+/// unmoved whatever the camera did.
+const STILL_MIN_TEXTURE: f64 = 0.01;
+
+/// Fewest textured blocks over a step's frame pairs for [`stood_still`] to
+/// decide; fewer say nothing.
+const STILL_MIN_BLOCKS: usize = 10;
+
+/// The share of a step's textured blocks that must be unmoved for the step
+/// to be a standstill. Other traffic keeps moving past a waiting car; a
+/// moving car leaves some far blocks unmoved. Synthetic 5-camera stop-and-go
+/// logs (docs/design-notes.md, "Standstills"): at 2 Hz standing steps had
+/// 0.72-1.0 and steps averaging 0.5 m/s or more at most 0.41; at 10 Hz
+/// standing steps 0.84-1.0, those at 1.6 m/s or more at most 0.58.
+pub const STILL_BLOCK_SHARE: f64 = 2.0 / 3.0;
+
+/// Short of a standstill, the share of a step's textured blocks unmoved at
+/// which the step is slow, and the road's search starts it at a quarter of
+/// its length ([`best_step_factors`]), reaching down to a sixteenth: the
+/// searched grid otherwise stops at a quarter, and a car slowing to a stop
+/// comes out too fast. At 10 Hz steps at 3.3 m/s or less had 0.40 or more,
+/// at 8 m/s 0.33 at most; at 2 Hz steps at 1 m/s or more 0.29 at most
+/// (docs/design-notes.md, "Standstills").
+pub const SLOW_BLOCK_SHARE: f64 = 0.4;
+
+/// How much of two frames of one camera, compared pixel for pixel, did not
+/// move ([`unmoved_blocks`]).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct UnmovedBlocks {
+    /// Blocks with texture enough to show a move, inside both images.
+    pub textured: usize,
+    /// Of those, blocks that moved by less than about half a pixel.
+    pub unmoved: usize,
+}
+
+impl std::ops::AddAssign for UnmovedBlocks {
+    fn add_assign(&mut self, other: UnmovedBlocks) {
+        self.textured += other.textured;
+        self.unmoved += other.unmoved;
+    }
+}
+
+/// Compares `b` with `a` where they are, block by block: a block is unmoved
+/// where its mean absolute grey difference is at most half of `a`'s own one
+/// pixel over (the smaller of right and down; for a small shift the
+/// difference grows about linearly, so that is about half a pixel). A
+/// camera that stood still sees the same image up to noise, without any
+/// depth. None when the frames' sizes differ.
+pub fn unmoved_blocks(a: &PhotoView, b: &PhotoView) -> Option<UnmovedBlocks> {
+    if (a.width, a.height) != (b.width, b.height) {
+        return None;
+    }
+    let width = a.width;
+    let mut counts = UnmovedBlocks::default();
+    // Blocks end a pixel short of the right and bottom edges: each pixel
+    // needs its neighbours to the right and below.
+    for block_v in 0..a.height.saturating_sub(1) / STILL_BLOCK {
+        for block_u in 0..width.saturating_sub(1) / STILL_BLOCK {
+            let (mut moved, mut right, mut down) = (0.0f64, 0.0f64, 0.0f64);
+            let mut complete = true;
+            'block: for v in block_v * STILL_BLOCK..(block_v + 1) * STILL_BLOCK {
+                for u in block_u * STILL_BLOCK..(block_u + 1) * STILL_BLOCK {
+                    let i = v * width + u;
+                    // Padding, or a pixel beside it, leaves the block out.
+                    if !(a.valid[i] && b.valid[i] && a.valid[i + 1] && a.valid[i + width]) {
+                        complete = false;
+                        break 'block;
+                    }
+                    moved += (a.grey[i] - b.grey[i]).abs() as f64;
+                    right += (a.grey[i] - a.grey[i + 1]).abs() as f64;
+                    down += (a.grey[i] - a.grey[i + width]).abs() as f64;
+                }
+            }
+            let pixels = (STILL_BLOCK * STILL_BLOCK) as f64;
+            let one_pixel = right.min(down) / pixels;
+            if !complete || one_pixel < STILL_MIN_TEXTURE {
+                continue;
+            }
+            counts.textured += 1;
+            if moved / pixels <= 0.5 * one_pixel {
+                counts.unmoved += 1;
+            }
+        }
+    }
+    Some(counts)
+}
+
+/// Whether a step's frame pairs (one camera each, [`unmoved_blocks`]
+/// summed) say the rig stood still: at least [`STILL_BLOCK_SHARE`] of at
+/// least [`STILL_MIN_BLOCKS`] textured blocks unmoved.
+pub fn stood_still(blocks: UnmovedBlocks) -> bool {
+    unmoved_share(blocks).is_some_and(|share| share >= STILL_BLOCK_SHARE)
+}
+
+/// Whether a step that did not stand still moved slowly:
+/// [`SLOW_BLOCK_SHARE`] of at least [`STILL_MIN_BLOCKS`] textured blocks
+/// unmoved.
+pub fn moved_slowly(blocks: UnmovedBlocks) -> bool {
+    unmoved_share(blocks)
+        .is_some_and(|share| (SLOW_BLOCK_SHARE..STILL_BLOCK_SHARE).contains(&share))
+}
+
+/// The share of textured blocks unmoved; None below [`STILL_MIN_BLOCKS`].
+fn unmoved_share(blocks: UnmovedBlocks) -> Option<f64> {
+    (blocks.textured >= STILL_MIN_BLOCKS).then(|| blocks.unmoved as f64 / blocks.textured as f64)
+}
+
 /// Agreement of one frame pair: pixels compared and their correlation.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct PairScore {
@@ -335,6 +447,10 @@ pub fn best_stretch(
     Some(stretch)
 }
 
+/// Where [`best_step_factors`] starts a slow step: the lower end of the
+/// search's grid ([`coarse_stretches`] at 1 reaches a quarter).
+const SLOW_START: f64 = 0.25;
+
 /// Rounds of [`best_step_factors`] over all steps: a step searched first is
 /// scored with the later ones still at the window's stretch, so a second
 /// round moves it again (docs/design-notes.md, "Step lengths from the
@@ -348,8 +464,11 @@ pub const STEP_ROUNDS: usize = 2;
 /// time outwards from the anchor, [`STEP_ROUNDS`] times over, each by
 /// [`best_stretch`]'s search on all pairs of frames of different timesteps
 /// (block coordinate descent on the window's dissimilarity). A step whose
-/// curve has no clear minimum keeps its factor. Returns `timesteps` factors
-/// and how many steps the images set (in any round).
+/// curve has no clear minimum keeps its factor, and so does a step that
+/// `still` marks (a standstill, [`stood_still`]: its length is 0 already).
+/// A step that `slow` marks ([`moved_slowly`]) starts at factor 1/4.
+/// Returns `timesteps` factors and how many steps the images set (in any
+/// round).
 ///
 /// One stretch for the whole window keeps the model's shape of the
 /// trajectory, and that shape barely follows the true motion (model cards,
@@ -361,13 +480,25 @@ pub fn best_step_factors(
     views: &[Option<PhotoView>],
     timesteps: usize,
     anchor: usize,
+    still: &[bool],
+    slow: &[bool],
 ) -> (Vec<f64>, usize) {
-    let mut factors = vec![1.0; timesteps];
+    let mut factors: Vec<f64> = (0..timesteps)
+        .map(|k| match slow.get(k) {
+            Some(true) => SLOW_START,
+            _ => 1.0,
+        })
+        .collect();
     if anchor >= timesteps {
         return (factors, 0);
     }
     let mut set = vec![false; timesteps];
     let order: Vec<usize> = (anchor + 1..timesteps).chain((1..=anchor).rev()).collect();
+    // A standstill's step is 0 whatever its factor: nothing to search.
+    let order: Vec<usize> = order
+        .into_iter()
+        .filter(|&k| !still.get(k).copied().unwrap_or(false))
+        .collect();
     for _ in 0..STEP_ROUNDS {
         for &k in &order {
             let found = best_stretch(
@@ -1166,6 +1297,25 @@ mod tests {
         assert!((stretch - 2.5).abs() < 0.1, "stretch {stretch}");
     }
 
+    /// The view of a camera at `road_from_cam` over a flat grey road.
+    fn flat_road_view(road_from_cam: &Isometry3<f64>) -> Option<PhotoView> {
+        PhotoView::of_road(
+            SIZE,
+            SIZE,
+            vec![0.5; SIZE * SIZE],
+            vec![true; SIZE * SIZE],
+            intrinsics(),
+            road_from_cam,
+        )
+    }
+
+    /// Road cameras `along` metres down the road, and their views.
+    fn road_cameras_at(along: &[f64]) -> (Vec<Isometry3<f64>>, Vec<Option<PhotoView>>) {
+        let truth: Vec<Isometry3<f64>> = along.iter().map(|&x| road_from_camera(x)).collect();
+        let views = truth.iter().map(|p| Some(road_view(p))).collect();
+        (truth, views)
+    }
+
     /// A road camera per timestep whose "model" steps 1 m along the road,
     /// each step scaled by its factor, in the first camera's frame.
     fn one_metre_steps(truth: &[Isometry3<f64>], factors: &[f64]) -> PosedFrames {
@@ -1184,10 +1334,9 @@ mod tests {
     fn each_step_of_a_slowing_trajectory_gets_its_own_length_from_the_road() {
         // 2.5 m, then 1 m, then 0.4 m along the road; the "model" says 1 m each.
         let along = [0.0, 2.5, 3.5, 3.9];
-        let truth: Vec<Isometry3<f64>> = along.iter().map(|&x| road_from_camera(x)).collect();
-        let views: Vec<Option<PhotoView>> = truth.iter().map(|p| Some(road_view(p))).collect();
+        let (truth, views) = road_cameras_at(&along);
         let poses_at = |factors: &[f64]| one_metre_steps(&truth, factors);
-        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0);
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &[]);
         assert_eq!(set, 3, "{factors:?}");
         assert_eq!(factors[0], 1.0);
         // Each timestep within 5 cm of where it is (the "model" put them 1.5 m,
@@ -1200,26 +1349,103 @@ mod tests {
     }
 
     #[test]
+    fn a_camera_that_stood_still_is_told_from_one_that_crept_forward() {
+        let here = road_view(&road_from_camera(0.0));
+        let again = road_view(&road_from_camera(0.0));
+        let still = unmoved_blocks(&here, &again).expect("same size");
+        assert!(still.textured >= STILL_MIN_BLOCKS, "{still:?}");
+        assert_eq!(still.unmoved, still.textured);
+        assert!(stood_still(still));
+        // 30 cm ahead (0.6 m/s at 2 Hz) the road near the camera moves by pixels.
+        let crept = unmoved_blocks(&here, &road_view(&road_from_camera(0.3))).expect("same size");
+        assert_eq!(crept.textured, still.textured);
+        assert!(!stood_still(crept), "{crept:?}");
+    }
+
+    #[test]
+    fn a_standstill_is_kept_where_traffic_passes_and_noise_is_not_motion() {
+        let here = road_view(&road_from_camera(0.0));
+        let mut again = road_view(&road_from_camera(0.0));
+        // Noise of a third of a grey level, and a car over three blocks.
+        for (i, grey) in again.grey.iter_mut().enumerate() {
+            *grey += if i % 2 == 0 { 0.0013 } else { -0.0013 };
+            if (SIZE * 24..SIZE * 32).contains(&i) && i % SIZE < 24 {
+                *grey = 1.0 - *grey;
+            }
+        }
+        let blocks = unmoved_blocks(&here, &again).expect("same size");
+        assert!(blocks.unmoved < blocks.textured, "{blocks:?}");
+        assert!(stood_still(blocks), "{blocks:?}");
+    }
+
+    #[test]
+    fn flat_images_or_different_sizes_say_nothing_of_a_standstill() {
+        let k = intrinsics();
+        let flat = || flat_road_view(&road_from_camera(0.0)).expect("a road view");
+        let blocks = unmoved_blocks(&flat(), &flat()).expect("same size");
+        assert_eq!(blocks.textured, 0);
+        assert!(!stood_still(blocks));
+        let small = PhotoView::of_road(
+            SIZE / 2,
+            SIZE,
+            vec![0.5; SIZE * SIZE / 2],
+            vec![true; SIZE * SIZE / 2],
+            k.clone(),
+            &road_from_camera(0.0),
+        )
+        .expect("a road view");
+        assert_eq!(unmoved_blocks(&flat(), &small), None);
+    }
+
+    #[test]
+    fn a_standing_step_is_not_searched_and_keeps_its_factor() {
+        // 2 m, then nothing; the "model" says 1 m each. The standstill is
+        // placed by its caller (factor 0 there): here step 2 is left alone.
+        let along = [0.0, 2.0, 2.0];
+        let (truth, views) = road_cameras_at(&along);
+        let poses_at = |factors: &[f64]| {
+            let mut zeroed = factors.to_vec();
+            zeroed[2] = 0.0;
+            one_metre_steps(&truth, &zeroed)
+        };
+        let (factors, set) =
+            best_step_factors(poses_at, &views, truth.len(), 0, &[false, false, true], &[]);
+        assert_eq!(set, 1, "{factors:?}");
+        assert_eq!(factors[2], 1.0);
+        assert!((factors[1] - 2.0).abs() < 0.05, "{factors:?}");
+    }
+
+    #[test]
+    fn slow_steps_start_short_and_reach_what_the_grid_alone_cannot() {
+        // 0.8 m per step where the "model" says 4 m: a fifth, below the
+        // grid's lower end (a quarter), so unmarked steps find no minimum.
+        let along = [0.0, 0.8, 1.6];
+        let (truth, views) = road_cameras_at(&along);
+        let poses_at = |factors: &[f64]| {
+            let metres: Vec<f64> = factors.iter().map(|f| 4.0 * f).collect();
+            one_metre_steps(&truth, &metres)
+        };
+        let (factors, _) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &[]);
+        assert!(factors[1] >= 0.25 && factors[2] >= 0.25, "{factors:?}");
+        let slow = [false, true, true];
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &slow);
+        assert_eq!(set, 2, "{factors:?}");
+        for k in 1..3 {
+            assert!(
+                (4.0 * factors[k] - 0.8).abs() < 0.05,
+                "step {k}: {factors:?}"
+            );
+        }
+    }
+
+    #[test]
     fn a_step_the_images_cannot_settle_keeps_its_length() {
         // A flat grey road: no pair can be scored (a flat image has no
         // correlation), so no step's curve exists.
         let truth: Vec<Isometry3<f64>> = (0..3).map(|t| road_from_camera(t as f64)).collect();
-        let k = intrinsics();
-        let views: Vec<Option<PhotoView>> = truth
-            .iter()
-            .map(|p| {
-                PhotoView::of_road(
-                    SIZE,
-                    SIZE,
-                    vec![0.5; SIZE * SIZE],
-                    vec![true; SIZE * SIZE],
-                    k.clone(),
-                    p,
-                )
-            })
-            .collect();
+        let views: Vec<Option<PhotoView>> = truth.iter().map(flat_road_view).collect();
         let poses_at = |factors: &[f64]| one_metre_steps(&truth, factors);
-        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0);
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &[]);
         assert_eq!((factors, set), (vec![1.0; 3], 0));
     }
 

@@ -17,8 +17,9 @@ use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
 use super::photometric::{
-    best_step_factors, best_step_turns, best_stretch, best_yaw_rate, window_frame, PhotoView,
-    PosedFrames, GROUND_CAMERA_HEIGHT_M, MIN_TURN_STEP_S,
+    best_step_factors, best_step_turns, best_stretch, best_yaw_rate, moved_slowly, stood_still,
+    unmoved_blocks, window_frame, PhotoView, PosedFrames, UnmovedBlocks, GROUND_CAMERA_HEIGHT_M,
+    MIN_TURN_STEP_S,
 };
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
@@ -311,6 +312,20 @@ fn place_from_rig(
         .iter()
         .position(|g| g.members.iter().any(|(index, _)| *index == 0))
         .unwrap_or(0);
+    // A rig that stood still between two timesteps has a step of 0, which no
+    // stretch of the model's step reaches (docs/design-notes.md, "Standstills").
+    let blocks: Vec<UnmovedBlocks> = match views {
+        Some(views) => unmoved_per_step(&groups, frames, views),
+        None => vec![UnmovedBlocks::default(); groups.len()],
+    };
+    let still: Vec<bool> = blocks.iter().map(|b| stood_still(*b)).collect();
+    // Steps whose images barely moved either: the road's search starts them short.
+    let slow: Vec<bool> = blocks.iter().map(|b| moved_slowly(*b)).collect();
+    let steps_still = still.iter().filter(|&&s| s).count();
+    if steps_still > 0 {
+        let factors: Vec<f64> = still.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
+        groups = with_step_factors(&groups, anchor_group, &factors);
+    }
     let anchor = groups.get(anchor_group).map(|g| g.position);
     // The turn is searched at the gain's length: where the images then choose
     // the length, they do so on the turned trajectory.
@@ -366,6 +381,8 @@ fn place_from_rig(
             road_views,
             groups.len(),
             anchor_group,
+            &still,
+            &slow,
         );
         (with_step_factors(groups, anchor_group, &factors), set)
     };
@@ -417,6 +434,11 @@ fn place_from_rig(
         // The report gives the pass that set more steps (each returns a count).
         steps_set = steps_set.max(set);
     }
+    // A step beside a standstill starts or ends one: at most what braking or
+    // pulling away covers in it, whatever the searches chose.
+    if steps_still > 0 {
+        groups = with_ramps_capped(&groups, anchor_group, &still, stretch);
+    }
     let search_s = turn_s + steps_clock.elapsed().as_secs_f64();
     let poses = stretched_poses(&groups, anchor, stretch);
     for (_, index, ref_from_cam) in &poses {
@@ -430,9 +452,106 @@ fn place_from_rig(
         search_s,
         steps_searched,
         steps_set,
+        steps_still,
         turn_steps_searched,
         turn_steps_set,
     }
+}
+
+/// The largest acceleration (m/s^2) of a car braking to a standstill or
+/// pulling away from one, for the steps beside a standstill: about half a
+/// g, harder than ordinary braking and gentler than an emergency stop
+/// (docs/design-notes.md, "Standstills").
+const RAMP_ACCEL: f64 = 5.0;
+
+/// `groups` with the steps on either side of each standstill (`still`)
+/// no longer than a car covers pulling away from rest or braking to it: at
+/// most a t^2 / 2 from the standstill's end (or to its start) after t
+/// seconds, with a = [`RAMP_ACCEL`]. The trajectory is stretched by
+/// `stretch` when posed.
+fn with_ramps_capped(
+    groups: &[RigTimestep],
+    anchor: usize,
+    still: &[bool],
+    stretch: f64,
+) -> Vec<RigTimestep> {
+    let n = groups.len();
+    let is_still = |k: usize| still.get(k).copied().unwrap_or(false);
+    let reach = |seconds: f64| 0.5 * RAMP_ACCEL * seconds * seconds;
+    // lengths[k]: the step from timestep k - 1 to k, as posed.
+    let lengths: Vec<f64> = (0..n)
+        .map(|k| match k {
+            0 => 0.0,
+            _ => (groups[k].position - groups[k - 1].position).norm() * stretch,
+        })
+        .collect();
+    let mut capped = lengths.clone();
+    // Pulling away: from the end of each standstill forwards.
+    let mut rest: Option<(f64, f64)> = None; // (time at rest, distance since)
+    for k in 1..n {
+        if is_still(k) {
+            rest = Some((groups[k].time, 0.0));
+        } else if let Some((at, since)) = rest.as_mut() {
+            capped[k] = capped[k].min((reach(groups[k].time - *at) - *since).max(0.0));
+            *since += capped[k];
+        }
+    }
+    // Braking: from the start of each standstill backwards.
+    let mut rest: Option<(f64, f64)> = None;
+    for k in (1..n).rev() {
+        if is_still(k) {
+            rest = Some((groups[k - 1].time, 0.0));
+        } else if let Some((at, since)) = rest.as_mut() {
+            capped[k] = capped[k].min((reach(*at - groups[k - 1].time) - *since).max(0.0));
+            *since += capped[k];
+        }
+    }
+    let factors: Vec<f64> = lengths
+        .iter()
+        .zip(&capped)
+        .map(|(&length, &capped)| {
+            if length > capped {
+                capped / length
+            } else {
+                1.0
+            }
+        })
+        .collect();
+    with_step_factors(groups, anchor, &factors)
+}
+
+/// Per step between timesteps (index k: from k - 1 to k; index 0 is no
+/// step), how many of the textured blocks of each camera's frames at both
+/// timesteps did not move (`photometric::unmoved_blocks`, summed): what
+/// `photometric::stood_still` and `moved_slowly` read.
+fn unmoved_per_step(
+    groups: &[RigTimestep],
+    frames: &[DecodedFrame],
+    views: &[Option<PhotoView>],
+) -> Vec<UnmovedBlocks> {
+    let view = |index: usize| views.get(index).and_then(Option::as_ref);
+    (0..groups.len())
+        .map(|k| {
+            let mut blocks = UnmovedBlocks::default();
+            if k == 0 {
+                return blocks;
+            }
+            for (before, _) in &groups[k - 1].members {
+                for (after, _) in &groups[k].members {
+                    if frames[*before].camera != frames[*after].camera {
+                        continue;
+                    }
+                    if let Some(counts) = view(*before)
+                        .zip(view(*after))
+                        .and_then(|(a, b)| unmoved_blocks(a, b))
+                    {
+                        blocks += counts;
+                    }
+                }
+            }
+            blocks
+        })
+        .collect()
 }
 
 /// `groups` with the heading changed by `turns[k]` radians about `up` over
@@ -548,6 +667,9 @@ pub struct Placement {
     /// and those they set (the rest keep the window's stretch).
     pub steps_searched: usize,
     pub steps_set: usize,
+    /// Steps between timesteps whose images say the rig stood still (set to
+    /// length 0 before any search; with or without the road).
+    pub steps_still: usize,
     /// Steps between timesteps whose own turn the images were asked for
     /// (`photometric::best_step_turns`), and those they set.
     pub turn_steps_searched: usize,
@@ -875,6 +997,42 @@ mod tests {
                 omega: Vector3::zeros(),
             })
             .collect()
+    }
+
+    #[test]
+    fn steps_beside_a_standstill_are_held_to_braking_and_pulling_away() {
+        // Seven timesteps 0.5 s apart at 5 m per step (10 m/s), standing
+        // still from timestep 3 to 4 (step 4); stretched by 2 when posed.
+        let mut groups: Vec<RigTimestep> = (0..7)
+            .map(|k| RigTimestep {
+                position: Vector3::new(5.0 * k as f64, 0.0, 0.0),
+                time: 0.5 * k as f64,
+                ..straight_at_10_m_s()[0].clone()
+            })
+            .collect();
+        for group in &mut groups[4..] {
+            group.position.x -= 5.0;
+        }
+        let still = [false, false, false, false, true, false, false];
+        let capped = with_ramps_capped(&groups, 0, &still, 2.0);
+        let posed = |k: usize| 2.0 * (capped[k].position.x - capped[k - 1].position.x);
+        // Braking: the step into the standstill at most 5 * 0.5^2 / 2 =
+        // 0.625 m, the one before it 5 * 1^2 / 2 - 0.625 = 1.875 m.
+        assert!((posed(3) - 0.625).abs() < 1e-9, "{}", posed(3));
+        assert!((posed(2) - 1.875).abs() < 1e-9, "{}", posed(2));
+        // 1.5 s before the standstill 5.625 m in all; step 1 (10 m) is cut to
+        // what is left, 3.125 m.
+        assert!((posed(1) - 3.125).abs() < 1e-9, "{}", posed(1));
+        // Pulling away the same; the standstill stays at 0.
+        assert_eq!(posed(4), 0.0);
+        assert!((posed(5) - 0.625).abs() < 1e-9, "{}", posed(5));
+        assert!((posed(6) - 1.875).abs() < 1e-9, "{}", posed(6));
+        // The anchor stays, and without a standstill nothing moves.
+        assert_eq!(capped[0].position, groups[0].position);
+        let unchanged = with_ramps_capped(&groups, 0, &[false; 7], 2.0);
+        for (a, b) in unchanged.iter().zip(&groups) {
+            assert!((a.position - b.position).norm() < 1e-12);
+        }
     }
 
     #[test]
