@@ -34,8 +34,7 @@ enum EgoLengthArg {
     Gain,
     /// Per window, the stretch that makes its frames of different timesteps agree best in the
     /// images through the model's depth (trajectory and points agree: sharper clouds); the
-    /// gain where the images do not settle it. With images and ground, steps whose cameras see
-    /// the same images again are standstills (length 0)
+    /// gain where the images do not settle it
     Images,
     /// As images, with the depth of a flat road at z = 0 of the log's base frame instead of the
     /// model's (pixels looking down at the road only), then each step between timesteps its own
@@ -64,7 +63,8 @@ enum PoseRefinementArg {
     /// (`--metadata none`) each timestep's rig as one, else each frame's centre (rotations
     /// stay). Calibrated windows with a base frame: the fused rig turned about the vertical at
     /// one yaw rate per window, then each timestep's heading on its own (steps of at least
-    /// 0.13 s)
+    /// 0.13 s). Calibrated windows: steps between timesteps whose cameras see their images
+    /// again are standstills, length 0 (with `--ego-length ground` or `images` also when off)
     Images,
 }
 
@@ -870,12 +870,12 @@ fn run(cli: Cli) -> Result<()> {
                         run.road_steps_set, run.road_steps
                     );
                 }
-                if run.still_steps > 0 {
-                    println!(
-                        "standstills: {} step(s) between timesteps whose images show the rig standing still",
-                        run.still_steps
-                    );
-                }
+            }
+            if run.still_steps > 0 {
+                println!(
+                    "standstills: {} step(s) between timesteps whose images show the rig standing still",
+                    run.still_steps
+                );
             }
             if let Some(median) = run.yaw_rate_median_deg_s {
                 println!(

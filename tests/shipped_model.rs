@@ -525,10 +525,23 @@ fn positions(path: &Path, topic: &str, child: &str) -> Vec<(u64, nalgebra::Vecto
 /// A car that waits at a light: the model moves the rig between timesteps
 /// as far as a moving one, and no stretch of its steps reaches 0, so the
 /// steps whose images show a standstill are placed at length 0
-/// (`photometric::stood_still`), says so, and records it; steps driven are
+/// (`photometric::step_motion`), says so, and records it; steps driven are
 /// not.
 #[test]
 fn a_2_hz_log_that_stops_is_written_standing_where_the_car_stood() {
+    written_standing_where_the_car_stood(&[]);
+}
+
+/// The same where the ego gain sets the length: the standstill needs the
+/// images only, not the road.
+#[test]
+fn a_standstill_is_written_standing_with_the_ego_gain_too() {
+    written_standing_where_the_car_stood(&["--ego-length", "gain"]);
+}
+
+/// Processes a synthetic 2 Hz stop-and-go log with `args` and checks that
+/// its standstill is written standing and its driven steps are not.
+fn written_standing_where_the_car_stood(args: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
     let input = dir.path().join("drive.mcap");
     let config = rig3r::synth::SynthConfig {
@@ -541,7 +554,7 @@ fn a_2_hz_log_that_stops_is_written_standing_where_the_car_stood() {
         ..Default::default()
     };
     synthesize(&config, &input, |_, _| {}).unwrap();
-    let (report, record, stdout) = process_cli(&input, dir.path(), &[], "still");
+    let (report, record, stdout) = process_cli(&input, dir.path(), args, "still");
     let still = report["still_steps"].as_u64().unwrap();
     assert!(still > 0, "{report}");
     assert_eq!(record["still_steps"], still.to_string());

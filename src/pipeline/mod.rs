@@ -110,7 +110,10 @@ pub enum PoseRefinement {
     /// images"). A calibrated window whose base frame is known is turned
     /// about the vertical at the yaw rate its images choose
     /// (`rigid::fuse_rig_timesteps`): held out Calib 93.7 to 94.8
-    /// (docs/design-notes.md, "The rig's turn from the images").
+    /// (docs/design-notes.md, "The rig's turn from the images"). In every
+    /// calibrated window, steps between timesteps whose cameras see their
+    /// images again stand still (length 0; `photometric::step_motion`; with
+    /// `EgoLength::Images` or `Ground` also when refinement is off).
     #[default]
     Images,
 }
@@ -125,9 +128,7 @@ pub enum EgoLength {
     /// Per window, the stretch that makes frames of different timesteps
     /// agree best in the images through the model's depth
     /// (`photometric::best_stretch`); the ego gain where the images do not
-    /// settle it. Steps between timesteps whose cameras see the same images
-    /// again stand still (length 0; `photometric::stood_still`, also with
-    /// `Ground`). The trajectory then agrees with the points (sharper
+    /// settle it. The trajectory then agrees with the points (sharper
     /// clouds), but inherits the model's depth scale error: on the held-out
     /// set its poses score lower than the gain's (docs/design-notes.md).
     Images,
@@ -1136,6 +1137,9 @@ impl RunState {
                         self.pose_refinement == PoseRefinement::Images && predictor.predicts_depth()
                     })
                     .map(|base_from_ref| base_from_ref.rotation.inverse() * Vector3::z()),
+                // Wherever the images refine anything: a standstill needs no depth.
+                self.pose_refinement == PoseRefinement::Images
+                    || self.ego_length != EgoLength::Gain,
             );
             self.rig_fused_frames += fused.frames as u64;
             self.photometric_stretches.extend(fused.photometric_stretch);

@@ -202,7 +202,7 @@ const STILL_BLOCK: usize = 8;
 /// unmoved whatever the camera did.
 const STILL_MIN_TEXTURE: f64 = 0.01;
 
-/// Fewest textured blocks over a step's frame pairs for [`stood_still`] to
+/// Fewest textured blocks over a step's frame pairs for [`step_motion`] to
 /// decide; fewer say nothing.
 const STILL_MIN_BLOCKS: usize = 10;
 
@@ -222,6 +222,30 @@ pub const STILL_BLOCK_SHARE: f64 = 2.0 / 3.0;
 /// at 8 m/s 0.33 at most; at 2 Hz steps at 1 m/s or more 0.29 at most
 /// (docs/design-notes.md, "Standstills").
 pub const SLOW_BLOCK_SHARE: f64 = 0.4;
+
+/// A frame's grey levels (0 to 1) and valid pixels at model resolution, in
+/// raster order: all that [`unmoved_blocks`] reads, so the standstill test
+/// needs no depth and no intrinsics.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GreyImage {
+    pub width: usize,
+    pub height: usize,
+    pub grey: Vec<f32>,
+    pub valid: Vec<bool>,
+}
+
+impl GreyImage {
+    /// The frame's image in grey; None when its sizes disagree.
+    pub fn of(frame: &WindowFrame) -> Option<GreyImage> {
+        let (width, height, grey, valid) = grey_levels(frame)?;
+        Some(GreyImage {
+            width,
+            height,
+            grey,
+            valid,
+        })
+    }
+}
 
 /// How much of two frames of one camera, compared pixel for pixel, did not
 /// move ([`unmoved_blocks`]).
@@ -246,7 +270,7 @@ impl std::ops::AddAssign for UnmovedBlocks {
 /// difference grows about linearly, so that is about half a pixel). A
 /// camera that stood still sees the same image up to noise, without any
 /// depth. None when the frames' sizes differ.
-pub fn unmoved_blocks(a: &PhotoView, b: &PhotoView) -> Option<UnmovedBlocks> {
+pub fn unmoved_blocks(a: &GreyImage, b: &GreyImage) -> Option<UnmovedBlocks> {
     if (a.width, a.height) != (b.width, b.height) {
         return None;
     }
@@ -285,24 +309,37 @@ pub fn unmoved_blocks(a: &PhotoView, b: &PhotoView) -> Option<UnmovedBlocks> {
     Some(counts)
 }
 
-/// Whether a step's frame pairs (one camera each, [`unmoved_blocks`]
-/// summed) say the rig stood still: at least [`STILL_BLOCK_SHARE`] of at
-/// least [`STILL_MIN_BLOCKS`] textured blocks unmoved.
-pub fn stood_still(blocks: UnmovedBlocks) -> bool {
-    unmoved_share(blocks).is_some_and(|share| share >= STILL_BLOCK_SHARE)
+/// What a step between timesteps looks like in its images before any
+/// search ([`step_motion`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum StepMotion {
+    /// Moving, or the images do not say.
+    #[default]
+    Moving,
+    /// Moving slowly: the road's search starts the step short
+    /// ([`best_step_factors`]).
+    Slow,
+    /// Standing still: the step's length is 0.
+    Still,
 }
 
-/// Whether a step that did not stand still moved slowly:
-/// [`SLOW_BLOCK_SHARE`] of at least [`STILL_MIN_BLOCKS`] textured blocks
-/// unmoved.
-pub fn moved_slowly(blocks: UnmovedBlocks) -> bool {
-    unmoved_share(blocks)
-        .is_some_and(|share| (SLOW_BLOCK_SHARE..STILL_BLOCK_SHARE).contains(&share))
-}
-
-/// The share of textured blocks unmoved; None below [`STILL_MIN_BLOCKS`].
-fn unmoved_share(blocks: UnmovedBlocks) -> Option<f64> {
-    (blocks.textured >= STILL_MIN_BLOCKS).then(|| blocks.unmoved as f64 / blocks.textured as f64)
+/// What a step's frame pairs (one camera each, [`unmoved_blocks`] summed)
+/// say of its motion: still where at least [`STILL_BLOCK_SHARE`] of at
+/// least [`STILL_MIN_BLOCKS`] textured blocks are unmoved, slow where at
+/// least [`SLOW_BLOCK_SHARE`] are; fewer textured blocks say nothing
+/// (moving).
+pub fn step_motion(blocks: UnmovedBlocks) -> StepMotion {
+    if blocks.textured < STILL_MIN_BLOCKS {
+        return StepMotion::Moving;
+    }
+    let share = blocks.unmoved as f64 / blocks.textured as f64;
+    if share >= STILL_BLOCK_SHARE {
+        StepMotion::Still
+    } else if share >= SLOW_BLOCK_SHARE {
+        StepMotion::Slow
+    } else {
+        StepMotion::Moving
+    }
 }
 
 /// Agreement of one frame pair: pixels compared and their correlation.
@@ -465,8 +502,8 @@ pub const STEP_ROUNDS: usize = 2;
 /// [`best_stretch`]'s search on all pairs of frames of different timesteps
 /// (block coordinate descent on the window's dissimilarity). A step whose
 /// curve has no clear minimum keeps its factor, and so does a step that
-/// `still` marks (a standstill, [`stood_still`]: its length is 0 already).
-/// A step that `slow` marks ([`moved_slowly`]) starts at factor 1/4.
+/// `motion` says stood still ([`step_motion`]: its length is 0 already).
+/// A slow step starts at factor 1/4.
 /// Returns `timesteps` factors and how many steps the images set (in any
 /// round).
 ///
@@ -480,12 +517,12 @@ pub fn best_step_factors(
     views: &[Option<PhotoView>],
     timesteps: usize,
     anchor: usize,
-    still: &[bool],
-    slow: &[bool],
+    motion: &[StepMotion],
 ) -> (Vec<f64>, usize) {
+    let motion_of = |k: usize| motion.get(k).copied().unwrap_or_default();
     let mut factors: Vec<f64> = (0..timesteps)
-        .map(|k| match slow.get(k) {
-            Some(true) => SLOW_START,
+        .map(|k| match motion_of(k) {
+            StepMotion::Slow => SLOW_START,
             _ => 1.0,
         })
         .collect();
@@ -497,7 +534,7 @@ pub fn best_step_factors(
     // A standstill's step is 0 whatever its factor: nothing to search.
     let order: Vec<usize> = order
         .into_iter()
-        .filter(|&k| !still.get(k).copied().unwrap_or(false))
+        .filter(|&k| motion_of(k) != StepMotion::Still)
         .collect();
     for _ in 0..STEP_ROUNDS {
         for &k in &order {
@@ -1297,6 +1334,17 @@ mod tests {
         assert!((stretch - 2.5).abs() < 0.1, "stretch {stretch}");
     }
 
+    /// The grey image of a road camera `along` metres down the road.
+    fn road_grey(along: f64) -> GreyImage {
+        let view = road_view(&road_from_camera(along));
+        GreyImage {
+            width: view.width,
+            height: view.height,
+            grey: view.grey,
+            valid: view.valid,
+        }
+    }
+
     /// The view of a camera at `road_from_cam` over a flat grey road.
     fn flat_road_view(road_from_cam: &Isometry3<f64>) -> Option<PhotoView> {
         PhotoView::of_road(
@@ -1336,7 +1384,7 @@ mod tests {
         let along = [0.0, 2.5, 3.5, 3.9];
         let (truth, views) = road_cameras_at(&along);
         let poses_at = |factors: &[f64]| one_metre_steps(&truth, factors);
-        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &[]);
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[]);
         assert_eq!(set, 3, "{factors:?}");
         assert_eq!(factors[0], 1.0);
         // Each timestep within 5 cm of where it is (the "model" put them 1.5 m,
@@ -1350,22 +1398,21 @@ mod tests {
 
     #[test]
     fn a_camera_that_stood_still_is_told_from_one_that_crept_forward() {
-        let here = road_view(&road_from_camera(0.0));
-        let again = road_view(&road_from_camera(0.0));
-        let still = unmoved_blocks(&here, &again).expect("same size");
+        let here = road_grey(0.0);
+        let still = unmoved_blocks(&here, &road_grey(0.0)).expect("same size");
         assert!(still.textured >= STILL_MIN_BLOCKS, "{still:?}");
         assert_eq!(still.unmoved, still.textured);
-        assert!(stood_still(still));
+        assert_eq!(step_motion(still), StepMotion::Still);
         // 30 cm ahead (0.6 m/s at 2 Hz) the road near the camera moves by pixels.
-        let crept = unmoved_blocks(&here, &road_view(&road_from_camera(0.3))).expect("same size");
+        let crept = unmoved_blocks(&here, &road_grey(0.3)).expect("same size");
         assert_eq!(crept.textured, still.textured);
-        assert!(!stood_still(crept), "{crept:?}");
+        assert_eq!(step_motion(crept), StepMotion::Moving, "{crept:?}");
     }
 
     #[test]
     fn a_standstill_is_kept_where_traffic_passes_and_noise_is_not_motion() {
-        let here = road_view(&road_from_camera(0.0));
-        let mut again = road_view(&road_from_camera(0.0));
+        let here = road_grey(0.0);
+        let mut again = road_grey(0.0);
         // Noise of a third of a grey level, and a car over three blocks.
         for (i, grey) in again.grey.iter_mut().enumerate() {
             *grey += if i % 2 == 0 { 0.0013 } else { -0.0013 };
@@ -1375,30 +1422,26 @@ mod tests {
         }
         let blocks = unmoved_blocks(&here, &again).expect("same size");
         assert!(blocks.unmoved < blocks.textured, "{blocks:?}");
-        assert!(stood_still(blocks), "{blocks:?}");
+        assert_eq!(step_motion(blocks), StepMotion::Still, "{blocks:?}");
     }
 
     #[test]
     fn flat_images_or_different_sizes_say_nothing_of_a_standstill() {
-        let k = intrinsics();
-        let flat = || flat_road_view(&road_from_camera(0.0)).expect("a road view");
-        let blocks = unmoved_blocks(&flat(), &flat()).expect("same size");
+        let flat = |width: usize| GreyImage {
+            width,
+            height: SIZE,
+            grey: vec![0.5; width * SIZE],
+            valid: vec![true; width * SIZE],
+        };
+        let blocks = unmoved_blocks(&flat(SIZE), &flat(SIZE)).expect("same size");
         assert_eq!(blocks.textured, 0);
-        assert!(!stood_still(blocks));
-        let small = PhotoView::of_road(
-            SIZE / 2,
-            SIZE,
-            vec![0.5; SIZE * SIZE / 2],
-            vec![true; SIZE * SIZE / 2],
-            k.clone(),
-            &road_from_camera(0.0),
-        )
-        .expect("a road view");
-        assert_eq!(unmoved_blocks(&flat(), &small), None);
+        assert_eq!(step_motion(blocks), StepMotion::Moving);
+        assert_eq!(unmoved_blocks(&flat(SIZE), &flat(SIZE / 2)), None);
     }
 
     #[test]
     fn a_standing_step_is_not_searched_and_keeps_its_factor() {
+        use StepMotion::{Moving, Still};
         // 2 m, then nothing; the "model" says 1 m each. The standstill is
         // placed by its caller (factor 0 there): here step 2 is left alone.
         let along = [0.0, 2.0, 2.0];
@@ -1409,7 +1452,7 @@ mod tests {
             one_metre_steps(&truth, &zeroed)
         };
         let (factors, set) =
-            best_step_factors(poses_at, &views, truth.len(), 0, &[false, false, true], &[]);
+            best_step_factors(poses_at, &views, truth.len(), 0, &[Moving, Moving, Still]);
         assert_eq!(set, 1, "{factors:?}");
         assert_eq!(factors[2], 1.0);
         assert!((factors[1] - 2.0).abs() < 0.05, "{factors:?}");
@@ -1417,6 +1460,7 @@ mod tests {
 
     #[test]
     fn slow_steps_start_short_and_reach_what_the_grid_alone_cannot() {
+        use StepMotion::{Moving, Slow};
         // 0.8 m per step where the "model" says 4 m: a fifth, below the
         // grid's lower end (a quarter), so unmarked steps find no minimum.
         let along = [0.0, 0.8, 1.6];
@@ -1425,10 +1469,10 @@ mod tests {
             let metres: Vec<f64> = factors.iter().map(|f| 4.0 * f).collect();
             one_metre_steps(&truth, &metres)
         };
-        let (factors, _) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &[]);
+        let (factors, _) = best_step_factors(poses_at, &views, truth.len(), 0, &[]);
         assert!(factors[1] >= 0.25 && factors[2] >= 0.25, "{factors:?}");
-        let slow = [false, true, true];
-        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &slow);
+        let slow = [Moving, Slow, Slow];
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &slow);
         assert_eq!(set, 2, "{factors:?}");
         for k in 1..3 {
             assert!(
@@ -1445,7 +1489,7 @@ mod tests {
         let truth: Vec<Isometry3<f64>> = (0..3).map(|t| road_from_camera(t as f64)).collect();
         let views: Vec<Option<PhotoView>> = truth.iter().map(flat_road_view).collect();
         let poses_at = |factors: &[f64]| one_metre_steps(&truth, factors);
-        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[], &[]);
+        let (factors, set) = best_step_factors(poses_at, &views, truth.len(), 0, &[]);
         assert_eq!((factors, set), (vec![1.0; 3], 0));
     }
 

@@ -17,9 +17,9 @@ use crate::util::stats::median;
 
 use super::decode::{DecodedFrame, WindowCameras};
 use super::photometric::{
-    best_step_factors, best_step_turns, best_stretch, best_yaw_rate, moved_slowly, stood_still,
-    unmoved_blocks, window_frame, PhotoView, PosedFrames, UnmovedBlocks, GROUND_CAMERA_HEIGHT_M,
-    MIN_TURN_STEP_S,
+    best_step_factors, best_step_turns, best_stretch, best_yaw_rate, step_motion, unmoved_blocks,
+    window_frame, GreyImage, PhotoView, PosedFrames, StepMotion, UnmovedBlocks,
+    GROUND_CAMERA_HEIGHT_M, MIN_TURN_STEP_S,
 };
 
 /// Places the calibrated cameras of each timestep from their fused rig pose.
@@ -44,12 +44,17 @@ use super::photometric::{
 /// "The rig's turn from the images"). After the length, each step between
 /// timesteps gets its own turn the same way (`photometric::best_step_turns`:
 /// a lane change turns one way and back).
+///
+/// With `standstills`, steps between timesteps whose cameras see their
+/// images again are placed at length 0 first, whatever sets the length
+/// (`photometric::step_motion`; docs/design-notes.md, "Standstills").
 pub fn fuse_rig_timesteps(
     cameras: &mut WindowCameras,
     window: &RigWindow,
     ego_gain: f64,
     photometric: Option<PhotoDepth>,
     turn_up: Option<Vector3<f64>>,
+    standstills: bool,
 ) -> Placement {
     if !cameras.metric {
         return Placement::default();
@@ -61,6 +66,14 @@ pub fn fuse_rig_timesteps(
         .filter_map(|f| Some(((f.timestep, f.camera), f.ref_from_cam_rig?)))
         .collect();
     let views = photometric.map(|depth| calibrated_views(cameras, window, depth));
+    // The images alone, without depth or intrinsics: a standstill needs nothing else.
+    let greys: Option<Vec<Option<GreyImage>>> = standstills.then(|| {
+        cameras
+            .frames
+            .iter()
+            .map(|decoded| window_frame(window, decoded).and_then(GreyImage::of))
+            .collect()
+    });
     // Rotations do not depend on depth, so the model's own depth serves the turn
     // whatever sets the length (the length's own views where they are the model's).
     let length_views_are_the_models = matches!(photometric, Some(PhotoDepth::Model));
@@ -95,6 +108,7 @@ pub fn fuse_rig_timesteps(
             &mounting,
             ego_gain,
             views.as_deref(),
+            greys.as_deref(),
             search_steps,
             turn_up.zip(turn_views.as_deref().or(views.as_deref())),
         )
@@ -224,6 +238,7 @@ fn place_from_rig(
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
     ego_gain: f64,
     views: Option<&[Option<PhotoView>]>,
+    greys: Option<&[Option<GreyImage>]>,
     search_steps: bool,
     turn: Option<(Vector3<f64>, &[Option<PhotoView>])>,
 ) -> Placement {
@@ -314,13 +329,13 @@ fn place_from_rig(
         .unwrap_or(0);
     // A rig that stood still between two timesteps has a step of 0, which no
     // stretch of the model's step reaches (docs/design-notes.md, "Standstills").
-    let blocks: Vec<UnmovedBlocks> = match views {
-        Some(views) => unmoved_per_step(&groups, frames, views),
+    let blocks: Vec<UnmovedBlocks> = match greys {
+        Some(greys) => unmoved_per_step(&groups, frames, greys),
         None => vec![UnmovedBlocks::default(); groups.len()],
     };
-    let still: Vec<bool> = blocks.iter().map(|b| stood_still(*b)).collect();
-    // Steps whose images barely moved either: the road's search starts them short.
-    let slow: Vec<bool> = blocks.iter().map(|b| moved_slowly(*b)).collect();
+    // Steps whose images barely moved are slow: the road's search starts them short.
+    let motion: Vec<StepMotion> = blocks.iter().map(|b| step_motion(*b)).collect();
+    let still: Vec<bool> = motion.iter().map(|&m| m == StepMotion::Still).collect();
     let steps_still = still.iter().filter(|&&s| s).count();
     if steps_still > 0 {
         let factors: Vec<f64> = still.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
@@ -381,8 +396,7 @@ fn place_from_rig(
             road_views,
             groups.len(),
             anchor_group,
-            &still,
-            &slow,
+            &motion,
         );
         (with_step_factors(groups, anchor_group, &factors), set)
     };
@@ -523,13 +537,13 @@ fn with_ramps_capped(
 /// Per step between timesteps (index k: from k - 1 to k; index 0 is no
 /// step), how many of the textured blocks of each camera's frames at both
 /// timesteps did not move (`photometric::unmoved_blocks`, summed): what
-/// `photometric::stood_still` and `moved_slowly` read.
+/// `photometric::step_motion` reads.
 fn unmoved_per_step(
     groups: &[RigTimestep],
     frames: &[DecodedFrame],
-    views: &[Option<PhotoView>],
+    greys: &[Option<GreyImage>],
 ) -> Vec<UnmovedBlocks> {
-    let view = |index: usize| views.get(index).and_then(Option::as_ref);
+    let view = |index: usize| greys.get(index).and_then(Option::as_ref);
     (0..groups.len())
         .map(|k| {
             let mut blocks = UnmovedBlocks::default();
@@ -891,7 +905,7 @@ mod tests {
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None).frames,
             8
         );
         assert_eq!(frames[8].ref_from_cam, loner);
@@ -933,7 +947,7 @@ mod tests {
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 2.0, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 2.0, None, None, false, None).frames,
             6
         );
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
@@ -978,7 +992,7 @@ mod tests {
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None).frames,
             12
         );
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
@@ -1133,7 +1147,7 @@ mod tests {
             ((1, 0), Isometry3::identity()),
         ]);
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None).frames,
             0
         );
         assert_eq!(frames[0].ref_from_cam, own);
