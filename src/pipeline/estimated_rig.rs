@@ -24,6 +24,7 @@ use crate::geometry::chordal_mean;
 use crate::util::stats::median;
 
 use super::decode::DecodedFrame;
+use super::photometric::{step_motion, unmoved_blocks, GreyImage, StepMotion, UnmovedBlocks};
 use super::rigid::{derivative_weights, median_vector, move_frame};
 
 /// Alternations of each fit; a window of 5 timesteps settles in a few.
@@ -307,6 +308,64 @@ fn fit_rig_rotations(
         .collect()
 }
 
+/// Holds the standstills of a window placed as a rig by channel and
+/// timestep: where the step from one timestep to the next stands still in
+/// its images (`photometric::step_motion` on each channel's two frames,
+/// `greys[i]` being frame i's image), every frame of the later timestep is
+/// moved by the one rigid motion that puts a channel's camera where it was
+/// the timestep before (the frames of a timestep move as one, so any
+/// channel's serves). The search through the model's depth cannot tell a
+/// standing step from a short one (docs/design-notes.md, "Standstills").
+/// The timestep of frame 0, whose frame the pointmap is in, stays. Returns
+/// the steps held.
+pub fn hold_standstills(frames: &mut [DecodedFrame], greys: &[Option<GreyImage>]) -> usize {
+    let mut by_timestep: BTreeMap<usize, BTreeMap<usize, usize>> = BTreeMap::new();
+    for (index, frame) in frames.iter().enumerate() {
+        by_timestep
+            .entry(frame.timestep)
+            .or_default()
+            .entry(frame.camera)
+            .or_insert(index);
+    }
+    let anchor = frames.first().map(|f| f.timestep);
+    let steps: Vec<(usize, usize)> = by_timestep
+        .keys()
+        .zip(by_timestep.keys().skip(1))
+        .map(|(&before, &after)| (before, after))
+        .collect();
+    let mut held = 0;
+    for (before, after) in steps {
+        if Some(after) == anchor {
+            continue;
+        }
+        let (earlier, later) = (&by_timestep[&before], &by_timestep[&after]);
+        let shared: Vec<(usize, usize)> = earlier
+            .iter()
+            .filter_map(|(camera, &a)| Some((a, *later.get(camera)?)))
+            .collect();
+        let mut blocks = UnmovedBlocks::default();
+        for &(a, b) in &shared {
+            let grey = |i: usize| greys.get(i).and_then(Option::as_ref);
+            if let Some(counts) = grey(a).zip(grey(b)).and_then(|(a, b)| unmoved_blocks(a, b)) {
+                blocks += counts;
+            }
+        }
+        let Some(&(a, b)) = shared.first() else {
+            continue;
+        };
+        if step_motion(blocks) != StepMotion::Still {
+            continue;
+        }
+        let back = frames[a].ref_from_cam * frames[b].ref_from_cam.inverse();
+        for frame in frames.iter_mut().filter(|f| f.timestep == after) {
+            let ref_from_cam = back * frame.ref_from_cam;
+            move_frame(frame, ref_from_cam);
+        }
+        held += 1;
+    }
+    held
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -354,6 +413,69 @@ mod tests {
             }
         }
         (frames, truth)
+    }
+
+    /// A 32x32 grey image of stripes at `phase` pixels (texture in both
+    /// directions): the same phase is the same image.
+    fn striped(phase: f64) -> Option<GreyImage> {
+        let size = 32;
+        let grey = (0..size * size)
+            .map(|i| {
+                let (u, v) = ((i % size) as f64, (i / size) as f64);
+                (0.5 + 0.2 * ((u + phase) * 0.9).sin() + 0.2 * (v * 0.7).cos()) as f32
+            })
+            .collect();
+        Some(GreyImage {
+            width: size,
+            height: size,
+            grey,
+            valid: vec![true; size * size],
+        })
+    }
+
+    #[test]
+    fn a_timestep_whose_images_did_not_change_is_put_back_where_the_one_before_was() {
+        // Two cameras over three timesteps; the rig stood still from 0 to 1
+        // (the same images), then moved (stripes shifted by 3 pixels). The
+        // search put timestep 1 a metre on and turned it.
+        let rig_from_cam = [
+            pose(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            pose(0.4, 0.0, 0.2, 0.0, 1.5, 0.0),
+        ];
+        let ref_from_rig = [
+            pose(0.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+            pose(0.0, 0.0, 1.0, 0.0, 0.1, 0.0),
+            pose(0.0, 0.0, 3.0, 0.0, 0.0, 0.0),
+        ];
+        let mut frames = Vec::new();
+        let mut greys = Vec::new();
+        for (t, rig) in ref_from_rig.iter().enumerate() {
+            for (k, mount) in rig_from_cam.iter().enumerate() {
+                let mut decoded = frame(t, k, rig * mount);
+                decoded.points_cam = vec![[0.0, 0.0, 5.0]];
+                frames.push(decoded);
+                greys.push(striped(k as f64 * 10.0 + if t == 2 { 3.0 } else { 0.0 }));
+            }
+        }
+        let points_before: Vec<Point3<f64>> = frames
+            .iter()
+            .map(|f| f.ref_from_cam * Point3::new(0.0, 0.0, 5.0))
+            .collect();
+        assert_eq!(hold_standstills(&mut frames, &greys), 1);
+        let truth: Vec<Isometry3<f64>> = [0, 0, 2]
+            .iter()
+            .flat_map(|&t| rig_from_cam.iter().map(move |m| ref_from_rig[t] * m))
+            .collect();
+        assert_poses_near(&frames, &truth, 1e-9, 1e-9);
+        // Each point stays where the model put it in the window's frame.
+        for (f, before) in frames.iter().zip(&points_before) {
+            let p = f.points_cam[0];
+            let now = f.ref_from_cam * Point3::new(p[0] as f64, p[1] as f64, p[2] as f64);
+            assert!((now - before).norm() < 1e-4, "{now} against {before}");
+        }
+        // Without the images nothing says the rig stood still.
+        let mut untouched = frames.clone();
+        assert_eq!(hold_standstills(&mut untouched, &[]), 0);
     }
 
     /// `noisy_window` with every frame at its true pose.

@@ -237,8 +237,9 @@ pub struct ProcessReport {
     /// whose own length the road's images were asked for, and those they set.
     pub road_steps: usize,
     pub road_steps_set: usize,
-    /// Steps between timesteps of calibrated windows whose images say the
-    /// rig stood still: placed at length 0.
+    /// Steps between timesteps whose images say the rig stood still, placed
+    /// at length 0: in calibrated windows, and in windows placed as a rig
+    /// by channel (`--metadata none`).
     pub still_steps: usize,
     /// Steps between timesteps of turned windows whose own turn the images
     /// were asked for, and those they set.
@@ -1066,6 +1067,15 @@ impl RunState {
             return 0;
         };
         *cameras = searched;
+        // The search scores a standing step no better than a short one; the images alone tell.
+        let greys: Vec<Option<photometric::GreyImage>> = cameras
+            .frames
+            .iter()
+            .map(|decoded| {
+                photometric::window_frame(window, decoded).and_then(photometric::GreyImage::of)
+            })
+            .collect();
+        self.still_steps += estimated_rig::hold_standstills(&mut cameras.frames, &greys);
         self.refined_windows += 1;
         self.refined_frames += moved as u64;
         placed
