@@ -4,7 +4,7 @@
 
 use std::collections::BTreeSet;
 
-use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+use nalgebra::{Isometry3, Matrix3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use crate::geometry::rotation::project_to_so3;
@@ -60,6 +60,8 @@ struct CameraSamples {
 /// Accumulates rig raymap estimates window by window (memory: a few numbers per frame).
 pub struct RigCalibrationEstimator {
     cameras: Vec<CameraSamples>,
+    /// The camera whose frame is the rig frame.
+    reference: usize,
 }
 
 fn median(values: &mut [f64]) -> Option<f64> {
@@ -71,18 +73,37 @@ fn median(values: &mut [f64]) -> Option<f64> {
 }
 
 impl RigCalibrationEstimator {
-    pub fn new(cameras: usize) -> Self {
+    pub fn new(cameras: usize, reference: usize) -> Self {
         RigCalibrationEstimator {
             cameras: vec![CameraSamples::default(); cameras],
+            reference,
         }
     }
 
-    pub fn add(&mut self, window: &WindowCameras) {
+    /// Adds a window's rig raymap estimates. With `model_chose_the_frame`
+    /// (the model was not given the rig) the rig frame of its raymaps is
+    /// the model's own guess, a few to 17 degrees from the reference camera
+    /// for `models/metadata-free` (docs/design-notes.md, "The rig
+    /// calibration's frame"), the same for every camera of the window: the
+    /// window's estimates are then re-expressed in its reference camera's
+    /// frame, the rig frame by definition. A window without a reference
+    /// frame keeps the model's. A window given the rig keeps its frame: the
+    /// reference camera's own estimate there is noise, not an offset.
+    pub fn add(&mut self, window: &WindowCameras, model_chose_the_frame: bool) {
+        let rig_from_model = if model_chose_the_frame {
+            self.reference_in(window)
+                .map(|model_from_ref| model_from_ref.inverse())
+        } else {
+            None
+        };
         for frame in &window.frames {
             let Some(samples) = self.cameras.get_mut(frame.camera) else {
                 continue;
             };
-            if let Some(rig_from_cam) = frame.rig_from_cam {
+            let rig_from_cam = frame
+                .rig_from_cam
+                .map(|pose| rig_from_model.map_or(pose, |gauge| gauge * pose));
+            if let Some(rig_from_cam) = rig_from_cam {
                 samples.rotation_sum += rig_from_cam.rotation.to_rotation_matrix().into_inner();
                 samples.translations.push(rig_from_cam.translation.vector);
                 samples.frame_timestamps_ns.insert(frame.timestamp_ns);
@@ -92,6 +113,34 @@ impl RigCalibrationEstimator {
                 samples.fy.push(k.fy);
             }
         }
+    }
+
+    /// The reference camera's pose in the window's rig raymap frame: the
+    /// chordal mean of its frames' rotations and the per-axis median of
+    /// their centres. None without such a frame.
+    fn reference_in(&self, window: &WindowCameras) -> Option<Isometry3<f64>> {
+        let poses: Vec<Isometry3<f64>> = window
+            .frames
+            .iter()
+            .filter(|f| f.camera == self.reference)
+            .filter_map(|f| f.rig_from_cam)
+            .collect();
+        if poses.is_empty() {
+            return None;
+        }
+        let rotation_sum: Matrix3<f64> = poses
+            .iter()
+            .map(|p| p.rotation.to_rotation_matrix().into_inner())
+            .sum();
+        let rotation = project_to_so3(&rotation_sum, "reference camera rotation mean").ok()?;
+        let axis = |k: usize| {
+            let mut v: Vec<f64> = poses.iter().map(|p| p.translation.vector[k]).collect();
+            median(&mut v).unwrap_or(0.0)
+        };
+        Some(Isometry3::from_parts(
+            Translation3::new(axis(0), axis(1), axis(2)),
+            UnitQuaternion::from_rotation_matrix(&rotation),
+        ))
     }
 
     pub fn estimate(
@@ -194,6 +243,80 @@ mod tests {
     }
 
     #[test]
+    fn rig_raymaps_in_a_frame_of_the_models_choosing_are_put_in_the_reference_cameras() {
+        // The model put the whole rig 12 degrees off (and 0.1 forward) in
+        // one window and 5 degrees the other way in the next.
+        let right_of_front =
+            Isometry3::new(Vector3::new(0.5, 0.0, 0.0), Vector3::new(0.0, 0.8, 0.0));
+        let window = |index: usize, offset: Isometry3<f64>| {
+            let frames = (0..2)
+                .flat_map(|timestep| {
+                    [(0, Isometry3::identity()), (1, right_of_front)].map(|(camera, pose)| {
+                        DecodedFrame {
+                            camera,
+                            timestep,
+                            timestamp_ns: (10 * index + timestep) as u64,
+                            ref_from_cam: Isometry3::identity(),
+                            intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
+                            rig_from_cam: Some(offset * pose),
+                            rig_intrinsics: None,
+                            points_cam: Vec::new(),
+                            colors: Vec::new(),
+                            confidence: Vec::new(),
+                        }
+                    })
+                })
+                .collect();
+            WindowCameras::unscaled(index, frames)
+        };
+        let offsets = [
+            Isometry3::new(Vector3::new(0.0, 0.0, 0.1), Vector3::new(0.0, 0.21, 0.0)),
+            Isometry3::new(Vector3::zeros(), Vector3::new(0.0, -0.09, 0.0)),
+        ];
+        let streams: Vec<CameraStream> = ["front", "right"]
+            .iter()
+            .map(|name| CameraStream {
+                name: name.to_string(),
+                topic: format!("/{name}"),
+                frame_id: name.to_string(),
+                frame_count: 4,
+                timestamps_ns: vec![0, 1, 10, 11],
+                width: 64,
+                height: 64,
+                intrinsics: None,
+                calibration_topic: None,
+                calibration_changes: false,
+                base_frame: None,
+                base_from_cam: None,
+            })
+            .collect();
+        let estimate = |model_chose_the_frame: bool| {
+            let mut estimator = RigCalibrationEstimator::new(2, 0);
+            for (index, offset) in offsets.iter().enumerate() {
+                estimator.add(&window(index, *offset), model_chose_the_frame);
+            }
+            estimator.estimate(&streams, 0, None, false)
+        };
+        let pose_of = |camera: &RigCameraEstimate| {
+            let [x, y, z] = camera.translation.expect("a translation");
+            let [i, j, k, w] = camera.rotation_xyzw.expect("a rotation");
+            Isometry3::from_parts(
+                Translation3::new(x, y, z),
+                UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(w, i, j, k)),
+            )
+        };
+        let regauged = estimate(true);
+        let front = pose_of(&regauged.cameras[0]);
+        assert!(front.rotation.angle() < 1e-9 && front.translation.vector.norm() < 1e-9);
+        let right = pose_of(&regauged.cameras[1]);
+        assert!(right.rotation.angle_to(&right_of_front.rotation) < 1e-9);
+        assert!((right.translation.vector - right_of_front.translation.vector).norm() < 1e-9);
+        // Given the rig, the model's frame stays: here the offsets' mean remains.
+        let kept = pose_of(&estimate(false).cameras[0]);
+        assert!(kept.rotation.angle() > 0.05, "{kept}");
+    }
+
+    #[test]
     fn frames_count_each_frame_once_and_samples_each_window_observation() {
         let camera = CameraStream {
             name: "front".into(),
@@ -209,10 +332,10 @@ mod tests {
             base_frame: None,
             base_from_cam: None,
         };
-        let mut estimator = RigCalibrationEstimator::new(1);
+        let mut estimator = RigCalibrationEstimator::new(1, 0);
         // Overlapping windows: frames 20 and 30 are in both.
-        estimator.add(&window(0, &[10, 20, 30]));
-        estimator.add(&window(1, &[20, 30, 40]));
+        estimator.add(&window(0, &[10, 20, 30]), false);
+        estimator.add(&window(1, &[20, 30, 40]), false);
         let calibration = estimator.estimate(&[camera], 0, None, false);
         let front = &calibration.cameras[0];
         assert_eq!((front.frames, front.samples), (4, 6));

@@ -594,7 +594,7 @@ pub fn process_scanned_with_sink(
     let base_from_ref = info.cameras[reference].base_from_cam;
     let mut state = RunState {
         stitcher: Stitcher::new(),
-        calibration: RigCalibrationEstimator::new(info.cameras.len()),
+        calibration: RigCalibrationEstimator::new(info.cameras.len(), reference),
         alignment: Vec::new(),
         frames_posed: 0,
         windows: 0,
@@ -1228,7 +1228,12 @@ impl RunState {
         // The last window may start early to reach the log's end, so keep the whole window.
         let keep_from = window.first_timestep;
         let (placed, alignment) = self.stitcher.add(&poses, keep_from);
-        self.calibration.add(&cameras);
+        // Without a rig in its input, the model's rig raymaps are in a frame of its own choosing.
+        let model_chose_the_frame = window
+            .frames
+            .iter()
+            .all(|f| f.metadata.rig_raymap.is_none());
+        self.calibration.add(&cameras, model_chose_the_frame);
         let discovery = self.discovery.as_mut().map(|d| d.add(&cameras));
         times.stitch_s += clock.elapsed().as_secs_f64();
         sink.window(&WindowOutput {
