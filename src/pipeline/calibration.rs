@@ -218,25 +218,33 @@ impl RigCalibrationEstimator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::camera::Intrinsics;
     use crate::pipeline::decode::DecodedFrame;
-    use nalgebra::Isometry3;
+    use crate::pipeline::test_util::frame;
+
+    /// A frame of `camera` at `timestamp_ns` whose rig raymap put it at `rig_from_cam`.
+    fn rig_frame(
+        camera: usize,
+        timestep: usize,
+        timestamp_ns: u64,
+        rig_from_cam: Isometry3<f64>,
+    ) -> DecodedFrame {
+        let mut decoded = frame(timestep, camera, Isometry3::identity());
+        decoded.timestamp_ns = timestamp_ns;
+        decoded.rig_from_cam = Some(rig_from_cam);
+        decoded
+    }
 
     fn window(index: usize, timestamps_ns: &[u64]) -> WindowCameras {
         let frames = timestamps_ns
             .iter()
             .enumerate()
-            .map(|(timestep, &timestamp_ns)| DecodedFrame {
-                camera: 0,
-                timestep,
-                timestamp_ns,
-                ref_from_cam: Isometry3::identity(),
-                intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
-                rig_from_cam: Some(Isometry3::translation(0.0, 0.0, 1.0)),
-                rig_intrinsics: None,
-                points_cam: Vec::new(),
-                colors: Vec::new(),
-                confidence: Vec::new(),
+            .map(|(timestep, &timestamp_ns)| {
+                rig_frame(
+                    0,
+                    timestep,
+                    timestamp_ns,
+                    Isometry3::translation(0.0, 0.0, 1.0),
+                )
             })
             .collect();
         WindowCameras::unscaled(index, frames)
@@ -252,18 +260,8 @@ mod tests {
             let frames = (0..2)
                 .flat_map(|timestep| {
                     [(0, Isometry3::identity()), (1, right_of_front)].map(|(camera, pose)| {
-                        DecodedFrame {
-                            camera,
-                            timestep,
-                            timestamp_ns: (10 * index + timestep) as u64,
-                            ref_from_cam: Isometry3::identity(),
-                            intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
-                            rig_from_cam: Some(offset * pose),
-                            rig_intrinsics: None,
-                            points_cam: Vec::new(),
-                            colors: Vec::new(),
-                            confidence: Vec::new(),
-                        }
+                        let timestamp_ns = (10 * index + timestep) as u64;
+                        rig_frame(camera, timestep, timestamp_ns, offset * pose)
                     })
                 })
                 .collect();
