@@ -445,6 +445,20 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
                     .is_some_and(|w| w.contains("a discovered rig has no base frame"))
             });
         assert!(!no_road || two_pass, "case {index}: {}", report["warnings"]);
+        // Without a base frame a discovered rig is turned about its cameras' shared up
+        // (`rigid::level_cameras_up`), and the warning says whether it was.
+        if no_road {
+            let turned = report["turned_windows"].as_u64().expect("turned_windows");
+            let says_turned = report["warnings"]
+                .to_string()
+                .contains("about its cameras' shared up");
+            assert_eq!(
+                says_turned,
+                turned > 0,
+                "case {index}: {}",
+                report["warnings"]
+            );
+        }
         // The calibration audit is printed per camera where the log has a calibration (with
         // --self-calibrate it is the discovery pass's estimate that is audited).
         let audited = stdout.contains("rig calibration from the images against the log's");
@@ -588,4 +602,46 @@ fn written_standing_where_the_car_stood(args: &[&str]) {
         2 * standing_written_still >= standing,
         "{standing_written_still} of {standing} standing steps written still"
     );
+}
+
+/// A rig discovered by a first pass has no vehicle frame, so no vertical of
+/// the vehicle's: it is turned about its cameras' shared up
+/// (`rigid::level_cameras_up`), and the warning says so; with
+/// `--pose-refinement off` it is not turned, and the warning says that.
+#[test]
+fn a_self_calibrated_rig_is_turned_about_its_cameras_shared_up() {
+    let dir = tempfile::tempdir().unwrap();
+    let input = dir.path().join("drive.mcap");
+    let config = rig3r::synth::SynthConfig {
+        duration_s: 3.0,
+        fps: 2.0,
+        lidar_hz: 0.0,
+        trajectory: rig3r::synth::TrajectoryKind::Curve,
+        seed: 7,
+        ..Default::default()
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    let warned = |report: &serde_json::Value, text: &str| {
+        report["warnings"]
+            .as_array()
+            .expect("warnings")
+            .iter()
+            .any(|w| w.as_str().is_some_and(|w| w.contains(text)))
+    };
+    let (turned, _, _) = process_cli(&input, dir.path(), &["--self-calibrate"], "turned");
+    assert!(!turned["self_calibration"].is_null(), "{turned}");
+    assert!(turned["turned_windows"].as_u64().unwrap() > 0, "{turned}");
+    assert!(
+        turned["yaw_rate_median_deg_s"].as_f64().is_some(),
+        "{turned}"
+    );
+    assert!(warned(&turned, "about its cameras' shared up"), "{turned}");
+    let (off, _, _) = process_cli(
+        &input,
+        dir.path(),
+        &["--self-calibrate", "--pose-refinement", "off"],
+        "off",
+    );
+    assert_eq!(off["turned_windows"].as_u64(), Some(0), "{off}");
+    assert!(warned(&off, "and the rig was not turned"), "{off}");
 }

@@ -671,14 +671,19 @@ pub fn process_scanned_with_sink(
         ));
     }
     if options.ego_length == EgoLength::Ground && state.rig_fused_frames > 0 {
+        // Without a base frame the turn takes the cameras' shared up (`rigid::level_cameras_up`).
+        let turn = if state.yaw_rates.is_empty() {
+            "and the rig was not turned by its images"
+        } else {
+            "the rig was turned by its images about its cameras' shared up"
+        };
         if options.self_calibration.is_some() {
-            warnings.push(
-                "trajectory length: a discovered rig has no base frame on the road, so the model's ego gain was used (and the rig was not turned by its images)"
-                    .to_string(),
-            );
+            warnings.push(format!(
+                "trajectory length: a discovered rig has no base frame on the road, so the model's ego gain was used ({turn})"
+            ));
         } else if base_from_ref.is_none() {
             warnings.push(format!(
-                "trajectory length: the reference camera {} has no extrinsics to a base frame, so the road is not known; the model's ego gain was used (and the rig was not turned by its images)",
+                "trajectory length: the reference camera {} has no extrinsics to a base frame, so the road is not known; the model's ego gain was used ({turn})",
                 info.cameras[reference].name
             ));
         }
@@ -1141,12 +1146,14 @@ impl RunState {
                         PhotoDepth::Ground(self.road_from_base * base_from_ref)
                     }),
                 },
-                // The turn needs the model's depth and the vehicle's vertical.
+                // The turn needs the model's depth and a vertical: the vehicle's, else
+                // that of the rig's cameras, mounted about level (a discovered rig).
                 vehicle_from_ref
+                    .map(|base_from_ref| base_from_ref.rotation.inverse() * Vector3::z())
+                    .or_else(|| rig.and_then(|rig| rigid::level_cameras_up(&rig.ref_from_cam)))
                     .filter(|_| {
                         self.pose_refinement == PoseRefinement::Images && predictor.predicts_depth()
-                    })
-                    .map(|base_from_ref| base_from_ref.rotation.inverse() * Vector3::z()),
+                    }),
                 // Wherever the images refine anything: a standstill needs no depth.
                 self.pose_refinement == PoseRefinement::Images
                     || self.ego_length != EgoLength::Gain,

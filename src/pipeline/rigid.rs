@@ -194,6 +194,21 @@ pub fn ground_depth_scale(
     Some(ratios[ratios.len() / 2])
 }
 
+/// The vertical of a rig without a vehicle frame (a discovered rig), in
+/// the reference camera's frame: the mean of its cameras' up axes (-y in
+/// the camera convention) through their mountings. Cameras on a vehicle
+/// are mounted about level whichever way they look, so their tilts
+/// average out (docs/design-notes.md, "The rig's turn from the images").
+/// None without a mounting, or where the up axes cancel.
+pub fn level_cameras_up(ref_from_cam: &[Option<Isometry3<f64>>]) -> Option<Vector3<f64>> {
+    let sum: Vector3<f64> = ref_from_cam
+        .iter()
+        .flatten()
+        .map(|mounting| mounting.rotation * -Vector3::y())
+        .sum();
+    (sum.norm() > 0.5).then(|| sum.normalize())
+}
+
 /// Where the photometric choice of a window's trajectory length takes each
 /// pixel's depth from.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -1011,6 +1026,45 @@ mod tests {
                 omega: Vector3::zeros(),
             })
             .collect()
+    }
+
+    #[test]
+    fn a_rig_of_level_cameras_has_their_shared_up_as_its_vertical() {
+        // Five cameras looking all round, each tilted a few degrees its own
+        // way; the reference pitched down by 3.
+        let yaws = [0.0f64, 45.0, -45.0, 90.0, -90.0];
+        let tilts = [
+            (-3.0f64, 0.0f64),
+            (2.0, 1.0),
+            (-2.0, -1.0),
+            (1.0, 2.0),
+            (-1.0, -2.0),
+        ];
+        let mountings: Vec<Option<Isometry3<f64>>> = yaws
+            .iter()
+            .zip(tilts)
+            .map(|(&yaw, (pitch, roll))| {
+                // Camera axes: x right, y down, z forward; yaw about -y.
+                let rotation =
+                    UnitQuaternion::from_axis_angle(&-Vector3::y_axis(), yaw.to_radians())
+                        * UnitQuaternion::from_axis_angle(&Vector3::x_axis(), pitch.to_radians())
+                        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), roll.to_radians());
+                Some(Isometry3::from_parts(
+                    Translation3::new(0.3, 0.0, 0.1),
+                    rotation,
+                ))
+            })
+            .collect();
+        let up = level_cameras_up(&mountings).expect("a vertical");
+        assert!(up.angle(&-Vector3::y()) < 2f64.to_radians(), "{up}");
+        assert_eq!(level_cameras_up(&[None, None]), None);
+        // A camera upside down and one upright cancel: no vertical.
+        let flipped = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI);
+        let cancelling = [
+            Some(Isometry3::identity()),
+            Some(Isometry3::from_parts(Translation3::identity(), flipped)),
+        ];
+        assert_eq!(level_cameras_up(&cancelling), None);
     }
 
     #[test]
