@@ -61,9 +61,9 @@ enum PoseRefinementArg {
     /// Moved to where the images agree best with the window's other frames through the model's
     /// depth. Windows the model saw without metadata: with a rig estimated by channel
     /// (`--metadata none`) each timestep's rig as one, else each frame's centre (rotations
-    /// stay). Calibrated windows with a base frame: the fused rig turned about the vertical at
-    /// one yaw rate per window, then each timestep's heading on its own (steps of at least
-    /// 0.13 s). Calibrated windows: steps between timesteps whose cameras see their images
+    /// stay). Calibrated windows: the fused rig turned about the vertical (the base frame's, else
+    /// the cameras' shared up) at one yaw rate per window, then each timestep's heading on its
+    /// own (steps of at least 0.13 s); steps between timesteps whose cameras see their images
     /// again are standstills, length 0 (with `--ego-length ground` or `images` also when off)
     Images,
 }

@@ -107,8 +107,9 @@ pub enum PoseRefinement {
     /// (`photometric::TRAJECTORY_STARTS`); otherwise each frame moves on its
     /// own. Held out it lifts the written metadata-free poses from 22.9 to
     /// 50.6 mAA@30 (docs/design-notes.md, "Metadata-free poses from the
-    /// images"). A calibrated window whose base frame is known is turned
-    /// about the vertical at the yaw rate its images choose
+    /// images"). A calibrated window is turned about the vertical (its
+    /// base frame's, else its cameras' shared up,
+    /// `rigid::level_cameras_up`) at the yaw rate its images choose
     /// (`rigid::fuse_rig_timesteps`): held out Calib 93.7 to 94.8
     /// (docs/design-notes.md, "The rig's turn from the images"). In every
     /// calibrated window, steps between timesteps whose cameras see their
