@@ -152,6 +152,28 @@ fn mcap_metadata(path: &Path, name: &str) -> std::collections::BTreeMap<String, 
 
 /// `rig3r process INPUT -o DIR/NAME.mcap EXTRA --report DIR/NAME.json`,
 /// which must succeed: the report, the output's `rig3r.run` record and stdout.
+/// `config` rendered into `dir` at 2 Hz without lidar (timesteps 0.5 s
+/// apart, as in the held-out set): the log's path.
+fn two_hz_drive(dir: &Path, config: rig3r::synth::SynthConfig) -> std::path::PathBuf {
+    let input = dir.join("drive.mcap");
+    let config = rig3r::synth::SynthConfig {
+        fps: 2.0,
+        lidar_hz: 0.0,
+        ..config
+    };
+    synthesize(&config, &input, |_, _| {}).unwrap();
+    input
+}
+
+/// Whether one of a `process` report's warnings contains `text`.
+fn warned(report: &serde_json::Value, text: &str) -> bool {
+    report["warnings"]
+        .as_array()
+        .expect("warnings")
+        .iter()
+        .any(|w| w.as_str().is_some_and(|w| w.contains(text)))
+}
+
 fn process_cli(
     input: &Path,
     dir: &Path,
@@ -436,22 +458,13 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
         }
         // Only a rig discovered by a first pass lacks the vehicle's base frame (its
         // windows, where fused, keep the gain's length: tests/eval_e2e.rs).
-        let no_road = report["warnings"]
-            .as_array()
-            .expect("warnings")
-            .iter()
-            .any(|w| {
-                w.as_str()
-                    .is_some_and(|w| w.contains("a discovered rig has no base frame"))
-            });
+        let no_road = warned(&report, "a discovered rig has no base frame");
         assert!(!no_road || two_pass, "case {index}: {}", report["warnings"]);
         // Without a base frame a discovered rig is turned about its cameras' shared up
         // (`rigid::level_cameras_up`), and the warning says whether it was.
         if no_road {
             let turned = report["turned_windows"].as_u64().expect("turned_windows");
-            let says_turned = report["warnings"]
-                .to_string()
-                .contains("about its cameras' shared up");
+            let says_turned = warned(&report, "about its cameras' shared up");
             assert_eq!(
                 says_turned,
                 turned > 0,
@@ -486,15 +499,12 @@ fn process_without_model_picks_the_shipped_models_and_self_calibrates_a_log_with
 #[test]
 fn calibrated_windows_of_a_2_hz_log_get_each_steps_turn_unless_refinement_is_off() {
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("drive.mcap");
     let config = rig3r::synth::SynthConfig {
         duration_s: 3.0,
-        fps: 2.0,
-        lidar_hz: 0.0,
         trajectory: rig3r::synth::TrajectoryKind::LaneChange,
         ..Default::default()
     };
-    synthesize(&config, &input, |_, _| {}).unwrap();
+    let input = two_hz_drive(dir.path(), config);
     let run = |extra: &[&str], name: &str| process_cli(&input, dir.path(), extra, name);
     let (turned, record, stdout) = run(&[], "turned");
     let windows = turned["windows"].as_u64().unwrap();
@@ -557,17 +567,14 @@ fn a_standstill_is_written_standing_with_the_ego_gain_too() {
 /// its standstill is written standing and its driven steps are not.
 fn written_standing_where_the_car_stood(args: &[&str]) {
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("drive.mcap");
     let config = rig3r::synth::SynthConfig {
         duration_s: 7.0,
-        fps: 2.0,
-        lidar_hz: 0.0,
         trajectory: rig3r::synth::TrajectoryKind::StopAndGo,
         speed_mps: 8.0,
         seed: 121,
         ..Default::default()
     };
-    synthesize(&config, &input, |_, _| {}).unwrap();
+    let input = two_hz_drive(dir.path(), config);
     let (report, record, stdout) = process_cli(&input, dir.path(), args, "still");
     let still = report["still_steps"].as_u64().unwrap();
     assert!(still > 0, "{report}");
@@ -611,23 +618,13 @@ fn written_standing_where_the_car_stood(args: &[&str]) {
 #[test]
 fn a_self_calibrated_rig_is_turned_about_its_cameras_shared_up() {
     let dir = tempfile::tempdir().unwrap();
-    let input = dir.path().join("drive.mcap");
     let config = rig3r::synth::SynthConfig {
         duration_s: 3.0,
-        fps: 2.0,
-        lidar_hz: 0.0,
         trajectory: rig3r::synth::TrajectoryKind::Curve,
         seed: 7,
         ..Default::default()
     };
-    synthesize(&config, &input, |_, _| {}).unwrap();
-    let warned = |report: &serde_json::Value, text: &str| {
-        report["warnings"]
-            .as_array()
-            .expect("warnings")
-            .iter()
-            .any(|w| w.as_str().is_some_and(|w| w.contains(text)))
-    };
+    let input = two_hz_drive(dir.path(), config);
     let (turned, _, _) = process_cli(&input, dir.path(), &["--self-calibrate"], "turned");
     assert!(!turned["self_calibration"].is_null(), "{turned}");
     assert!(turned["turned_windows"].as_u64().unwrap() > 0, "{turned}");

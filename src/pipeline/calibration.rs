@@ -234,6 +234,24 @@ mod tests {
         decoded
     }
 
+    /// A 64x64 channel `name` without calibration, with frames at `timestamps_ns`.
+    fn stream(name: &str, timestamps_ns: &[u64]) -> CameraStream {
+        CameraStream {
+            name: name.to_string(),
+            topic: format!("/{name}"),
+            frame_id: name.to_string(),
+            frame_count: timestamps_ns.len() as u64,
+            timestamps_ns: timestamps_ns.to_vec(),
+            width: 64,
+            height: 64,
+            intrinsics: None,
+            calibration_topic: None,
+            calibration_changes: false,
+            base_frame: None,
+            base_from_cam: None,
+        }
+    }
+
     fn window(index: usize, timestamps_ns: &[u64]) -> WindowCameras {
         let frames = timestamps_ns
             .iter()
@@ -271,23 +289,10 @@ mod tests {
             Isometry3::new(Vector3::new(0.0, 0.0, 0.1), Vector3::new(0.0, 0.21, 0.0)),
             Isometry3::new(Vector3::zeros(), Vector3::new(0.0, -0.09, 0.0)),
         ];
-        let streams: Vec<CameraStream> = ["front", "right"]
-            .iter()
-            .map(|name| CameraStream {
-                name: name.to_string(),
-                topic: format!("/{name}"),
-                frame_id: name.to_string(),
-                frame_count: 4,
-                timestamps_ns: vec![0, 1, 10, 11],
-                width: 64,
-                height: 64,
-                intrinsics: None,
-                calibration_topic: None,
-                calibration_changes: false,
-                base_frame: None,
-                base_from_cam: None,
-            })
-            .collect();
+        let streams = [
+            stream("front", &[0, 1, 10, 11]),
+            stream("right", &[0, 1, 10, 11]),
+        ];
         let estimate = |model_chose_the_frame: bool| {
             let mut estimator = RigCalibrationEstimator::new(2, 0);
             for (index, offset) in offsets.iter().enumerate() {
@@ -316,20 +321,7 @@ mod tests {
 
     #[test]
     fn frames_count_each_frame_once_and_samples_each_window_observation() {
-        let camera = CameraStream {
-            name: "front".into(),
-            topic: "/front".into(),
-            frame_id: "front".into(),
-            frame_count: 4,
-            timestamps_ns: vec![10, 20, 30, 40],
-            width: 64,
-            height: 64,
-            intrinsics: None,
-            calibration_topic: None,
-            calibration_changes: false,
-            base_frame: None,
-            base_from_cam: None,
-        };
+        let camera = stream("front", &[10, 20, 30, 40]);
         let mut estimator = RigCalibrationEstimator::new(1, 0);
         // Overlapping windows: frames 20 and 30 are in both.
         estimator.add(&window(0, &[10, 20, 30]), false);
