@@ -350,11 +350,23 @@ fn place_from_rig(
     };
     // Steps whose images barely moved are slow: the road's search starts them short.
     let motion: Vec<StepMotion> = blocks.iter().map(|b| step_motion(*b)).collect();
+    // At 10 Hz a car creeping at 1 m/s moves 10 cm a step and may look
+    // standing step by step: a run of standing steps must stand end to end.
+    let motion = match greys {
+        Some(greys) => split_still_runs(&motion, |start, end| {
+            unmoved_between(&groups, frames, greys, start, end)
+        }),
+        None => motion,
+    };
     let still: Vec<bool> = motion.iter().map(|&m| m == StepMotion::Still).collect();
     let steps_still = still.iter().filter(|&&s| s).count();
     if steps_still > 0 {
         let factors: Vec<f64> = still.iter().map(|&s| if s { 0.0 } else { 1.0 }).collect();
-        groups = with_step_factors(&groups, anchor_group, &factors);
+        groups = with_standstills_held(
+            &with_step_factors(&groups, anchor_group, &factors),
+            anchor_group,
+            &still,
+        );
     }
     let anchor = groups.get(anchor_group).map(|g| g.position);
     // The turn is searched at the gain's length: where the images then choose
@@ -364,7 +376,7 @@ fn place_from_rig(
         (Some((up, turn_views)), Some(anchor)) if groups.len() > 1 => best_yaw_rate(
             |rate| {
                 stretched_poses(
-                    &turned_groups(&groups, anchor_group, &up, rate),
+                    &turned_groups(&groups, anchor_group, &up, rate, &still),
                     anchor,
                     ego_gain,
                 )
@@ -377,7 +389,7 @@ fn place_from_rig(
         _ => None,
     };
     if let Some((up, rate)) = yaw_rate {
-        groups = turned_groups(&groups, anchor_group, &up, rate);
+        groups = turned_groups(&groups, anchor_group, &up, rate, &still);
     }
     let turn_s = turn_clock.elapsed().as_secs_f64();
     let photometric = match (views, anchor) {
@@ -426,9 +438,11 @@ fn place_from_rig(
     let mut turn_steps_searched = 0;
     let mut turn_steps_set = 0;
     if let Some((up, turn_views)) = turn.filter(|_| groups.len() > 1) {
+        // A standing step is not searched: it keeps its heading.
         let durations: Vec<f64> = (0..groups.len())
             .map(|k| match k {
                 0 => 0.0,
+                _ if still[k] => 0.0,
                 _ => groups[k].time - groups[k - 1].time,
             })
             .collect();
@@ -551,36 +565,112 @@ fn with_ramps_capped(
 
 /// Per step between timesteps (index k: from k - 1 to k; index 0 is no
 /// step), how many of the textured blocks of each camera's frames at both
-/// timesteps did not move (`photometric::unmoved_blocks`, summed): what
+/// timesteps did not move ([`unmoved_between`]): what
 /// `photometric::step_motion` reads.
 fn unmoved_per_step(
     groups: &[RigTimestep],
     frames: &[DecodedFrame],
     greys: &[Option<GreyImage>],
 ) -> Vec<UnmovedBlocks> {
-    let view = |index: usize| greys.get(index).and_then(Option::as_ref);
     (0..groups.len())
-        .map(|k| {
-            let mut blocks = UnmovedBlocks::default();
-            if k == 0 {
-                return blocks;
+        .map(|k| match k {
+            0 => UnmovedBlocks::default(),
+            _ => unmoved_between(groups, frames, greys, k - 1, k),
+        })
+        .collect()
+}
+
+/// How many of the textured blocks of each camera's frames at timesteps
+/// `start` and `end` (indices into `groups`) did not move between them
+/// (`photometric::unmoved_blocks`, summed over the cameras).
+fn unmoved_between(
+    groups: &[RigTimestep],
+    frames: &[DecodedFrame],
+    greys: &[Option<GreyImage>],
+    start: usize,
+    end: usize,
+) -> UnmovedBlocks {
+    let view = |index: usize| greys.get(index).and_then(Option::as_ref);
+    let mut blocks = UnmovedBlocks::default();
+    let (Some(before), Some(after)) = (groups.get(start), groups.get(end)) else {
+        return blocks;
+    };
+    for (before, _) in &before.members {
+        for (after, _) in &after.members {
+            if frames[*before].camera != frames[*after].camera {
+                continue;
             }
-            for (before, _) in &groups[k - 1].members {
-                for (after, _) in &groups[k].members {
-                    if frames[*before].camera != frames[*after].camera {
-                        continue;
-                    }
-                    if let Some(counts) = view(*before)
-                        .zip(view(*after))
-                        .and_then(|(a, b)| unmoved_blocks(a, b))
-                    {
-                        blocks += counts;
+            if let Some(counts) = view(*before)
+                .zip(view(*after))
+                .and_then(|(a, b)| unmoved_blocks(a, b))
+            {
+                blocks += counts;
+            }
+        }
+    }
+    blocks
+}
+
+/// `motion` (index k: the step from timestep k - 1 to k) with each run of
+/// two or more standing steps checked end to end: a car creeping a few
+/// centimetres a step looks standing step by step, and only over several
+/// steps do its images move. `unmoved(start, end)` compares the images of
+/// timesteps `start` and `end` (`photometric::step_motion` reads it). Where
+/// a run's ends do not stand, the longest stretch of it whose ends do keeps
+/// standing (of equally long ones, the one with the larger unmoved share)
+/// and the run's other steps are slow: the road's search then starts them
+/// short.
+fn split_still_runs(
+    motion: &[StepMotion],
+    unmoved: impl Fn(usize, usize) -> UnmovedBlocks,
+) -> Vec<StepMotion> {
+    // The unmoved share of a stretch that stands, else None.
+    let standing_share = |start: usize, end: usize| {
+        let blocks = unmoved(start, end);
+        (step_motion(blocks) == StepMotion::Still)
+            .then(|| blocks.unmoved as f64 / blocks.textured as f64)
+    };
+    let mut split = motion.to_vec();
+    let mut k = 1;
+    while k < motion.len() {
+        if motion[k] != StepMotion::Still {
+            k += 1;
+            continue;
+        }
+        // The run covers timesteps first..=last (steps first + 1..=last).
+        let first = k - 1;
+        let mut last = k;
+        while last + 1 < motion.len() && motion[last + 1] == StepMotion::Still {
+            last += 1;
+        }
+        k = last + 1;
+        if last - first < 2 || standing_share(first, last).is_some() {
+            continue;
+        }
+        // The longest stretch that stands; each single step did.
+        let mut standing = None;
+        for length in (1..last - first).rev() {
+            let mut best: Option<(f64, usize)> = None;
+            for start in first..=last - length {
+                if let Some(share) = standing_share(start, start + length) {
+                    if best.is_none_or(|(most, _)| share > most) {
+                        best = Some((share, start));
                     }
                 }
             }
-            blocks
-        })
-        .collect()
+            if let Some((_, start)) = best {
+                standing = Some((start, start + length));
+                break;
+            }
+        }
+        let standing = standing.unwrap_or((first, first + 1));
+        for (step, motion) in split.iter_mut().enumerate().take(last + 1).skip(first + 1) {
+            if step <= standing.0 || step > standing.1 {
+                *motion = StepMotion::Slow;
+            }
+        }
+    }
+    split
 }
 
 /// `groups` with the heading changed by `turns[k]` radians about `up` over
@@ -716,23 +806,84 @@ fn turned_groups(
     anchor: usize,
     up: &Vector3<f64>,
     rate: f64,
+    still: &[bool],
 ) -> Vec<RigTimestep> {
-    let Some(t0) = groups.get(anchor).map(|g| g.time) else {
+    // A car does not turn standing: the turn's clock stops over standstills.
+    let clock = moving_times(groups, still);
+    let Some(t0) = clock.get(anchor).copied() else {
         return groups.to_vec();
     };
     let turn = |t: f64| UnitQuaternion::from_scaled_axis(up * (rate * (t - t0)));
     let mut turned = groups.to_vec();
     rebuild_steps(groups, &mut turned, anchor, |j, k, step| {
-        turn(0.5 * (groups[j].time + groups[k].time)) * step
+        turn(0.5 * (clock[j] + clock[k])) * step
     });
-    for group in &mut turned {
-        let rotation = turn(group.time);
+    for (k, group) in turned.iter_mut().enumerate() {
+        let rotation = turn(clock[k]);
         group.rotation = rotation * group.rotation;
         group.velocity = rotation * group.velocity;
         // omega is in the rig's frame; the turn adds the rate about the vertical.
-        group.omega += group.rotation.inverse() * (up * rate);
+        if !at_rest(still, k) {
+            group.omega += group.rotation.inverse() * (up * rate);
+        }
     }
     turned
+}
+
+/// Each timestep's time (seconds, as `RigTimestep::time`) with the steps
+/// that stood still (`still[k]`: the step from timestep k - 1 to k) taken
+/// out: the clock of a turn.
+fn moving_times(groups: &[RigTimestep], still: &[bool]) -> Vec<f64> {
+    let mut clock = Vec::with_capacity(groups.len());
+    for (k, group) in groups.iter().enumerate() {
+        let time = match k {
+            0 => group.time,
+            _ if still.get(k).copied().unwrap_or(false) => clock[k - 1],
+            _ => clock[k - 1] + group.time - groups[k - 1].time,
+        };
+        clock.push(time);
+    }
+    clock
+}
+
+/// Whether timestep k begins or ends a standstill (`still[k]`: the step
+/// from k - 1 to k): the rig is at rest there.
+fn at_rest(still: &[bool], k: usize) -> bool {
+    let is_still = |k: usize| still.get(k).copied().unwrap_or(false);
+    is_still(k) || is_still(k + 1)
+}
+
+/// `groups` with each standstill's timestep farther from `anchor` given the
+/// nearer one's rotation (its position is the same already: the step's
+/// length is 0), and no angular velocity where the rig is at rest: the
+/// model's rotations differ a little from timestep to timestep wherever the
+/// rig is, and a car does not turn standing.
+fn with_standstills_held(
+    groups: &[RigTimestep],
+    anchor: usize,
+    still: &[bool],
+) -> Vec<RigTimestep> {
+    let is_still = |k: usize| still.get(k).copied().unwrap_or(false);
+    let mut held = groups.to_vec();
+    for k in anchor + 1..held.len() {
+        if is_still(k) {
+            held[k].rotation = held[k - 1].rotation;
+        }
+    }
+    for j in (0..anchor.min(held.len())).rev() {
+        if is_still(j + 1) {
+            held[j].rotation = held[j + 1].rotation;
+        }
+    }
+    let omegas: Vec<Vector3<f64>> = (0..held.len()).map(|k| rig_velocity(&held, k).1).collect();
+    for (k, (group, omega)) in held.iter_mut().zip(omegas).enumerate() {
+        group.omega = if at_rest(still, k) {
+            Vector3::zeros()
+        } else {
+            omega
+        };
+    }
+    held
 }
 
 /// Places `rebuilt`'s timesteps outwards from `anchor` (which stays) by the
@@ -1109,7 +1260,7 @@ mod tests {
         // anchor is the second. Turned at 0.3 rad/s about +z.
         let groups = straight_at_10_m_s();
         let up = Vector3::z();
-        let turned = turned_groups(&groups, 1, &up, 0.3);
+        let turned = turned_groups(&groups, 1, &up, 0.3, &[]);
         assert!((turned[1].position - groups[1].position).norm() < 1e-12);
         assert!(turned[1].rotation.angle() < 1e-12);
         for (k, group) in turned.iter().enumerate() {
@@ -1128,9 +1279,85 @@ mod tests {
             assert!((step - heading * 5.0).norm() < 1e-9, "step {k}: {step:?}");
         }
         // No turn leaves the trajectory as it was.
-        for (a, b) in turned_groups(&groups, 1, &up, 0.0).iter().zip(&groups) {
+        for (a, b) in turned_groups(&groups, 1, &up, 0.0, &[]).iter().zip(&groups) {
             assert!((a.position - b.position).norm() < 1e-12);
         }
+    }
+
+    #[test]
+    fn a_standing_rig_is_not_turned_and_keeps_its_heading() {
+        // Four timesteps 0.5 s apart; the rig stands between timesteps 1 and
+        // 2 (step 2). The anchor is the first.
+        let mut groups = straight_at_10_m_s();
+        for group in &mut groups[2..] {
+            group.position.x -= 5.0;
+        }
+        // The model's rotations differ a little at every timestep.
+        for (k, group) in groups.iter_mut().enumerate() {
+            group.rotation = UnitQuaternion::from_scaled_axis(Vector3::z() * (0.01 * k as f64));
+        }
+        let still = [false, false, true, false];
+        let held = with_standstills_held(&groups, 0, &still);
+        // The standstill's far timestep takes the near one's rotation; the rest keep theirs.
+        assert!(held[2].rotation.angle_to(&groups[1].rotation) < 1e-12);
+        assert!(held[3].rotation.angle_to(&groups[3].rotation) < 1e-12);
+        assert!(held[1].omega.norm() < 1e-12 && held[2].omega.norm() < 1e-12);
+        assert!(held[3].omega.norm() > 1e-3, "{:?}", held[3].omega);
+        // The turn's clock stops over the standstill: 0, 0.5, 0.5, 1.0 s.
+        assert_eq!(moving_times(&groups, &still), vec![0.0, 0.5, 0.5, 1.0]);
+        let up = Vector3::z();
+        let turned = turned_groups(&held, 0, &up, 0.2, &still);
+        let turn = |k: usize| held[k].rotation.inverse() * turned[k].rotation;
+        assert!((turn(1).angle() - 0.1).abs() < 1e-9);
+        assert!(
+            (turn(2).angle() - 0.1).abs() < 1e-9,
+            "standing: no more turn"
+        );
+        assert!((turn(3).angle() - 0.2).abs() < 1e-9);
+        assert!(turned[2].rotation.angle_to(&turned[1].rotation) < 1e-12);
+        assert!((turned[2].position - turned[1].position).norm() < 1e-12);
+        // Only the moving timesteps gain the rate.
+        assert!(turned[1].omega.norm() < 1e-12 && turned[2].omega.norm() < 1e-12);
+        let gained = turned[0].rotation * (turned[0].omega - held[0].omega);
+        assert!((gained - up * 0.2).norm() < 1e-9, "{gained:?}");
+    }
+
+    #[test]
+    fn a_run_of_standing_steps_whose_ends_moved_keeps_its_longest_standing_stretch() {
+        use StepMotion::{Moving, Slow, Still};
+        // Timesteps 0-5; steps 2-5 each look standing. The images stand
+        // between timesteps 3 and 5 (share 0.9) and 1 and 2 (0.8), not over
+        // any other stretch of two or more steps: the car crept, then stood.
+        let motion = [Moving, Moving, Still, Still, Still, Still];
+        let blocks = |unmoved| UnmovedBlocks {
+            textured: 100,
+            unmoved,
+        };
+        let unmoved = |start: usize, end: usize| match (start, end) {
+            (3, 5) => blocks(90),
+            _ if end - start == 1 => blocks(80),
+            _ => blocks(50),
+        };
+        let split = split_still_runs(&motion, unmoved);
+        assert_eq!(split, vec![Moving, Moving, Slow, Slow, Still, Still]);
+        // A run whose ends stand is left as it is.
+        assert_eq!(
+            split_still_runs(&motion, |_, _| blocks(80)),
+            motion.to_vec()
+        );
+        // Of single steps, the most unmoved stands.
+        let single = |start: usize, end: usize| match (start, end) {
+            (3, 4) => blocks(95),
+            _ if end - start == 1 => blocks(80),
+            _ => blocks(10),
+        };
+        assert_eq!(
+            split_still_runs(&motion, single),
+            vec![Moving, Moving, Slow, Slow, Still, Slow]
+        );
+        // A lone standing step is not checked again.
+        let lone = [Moving, Moving, Still, Moving];
+        assert_eq!(split_still_runs(&lone, |_, _| blocks(0)), lone.to_vec());
     }
 
     #[test]
@@ -1141,7 +1368,7 @@ mod tests {
         // Each step turned by the rate times its duration is the turn at that rate.
         let rate = 0.3;
         let per_step = with_step_turns(&groups, 1, &up, &[0.0, 0.15, 0.15, 0.15]);
-        let at_rate = turned_groups(&groups, 1, &up, rate);
+        let at_rate = turned_groups(&groups, 1, &up, rate, &[]);
         for (k, (a, b)) in per_step.iter().zip(&at_rate).enumerate() {
             assert!((a.position - b.position).norm() < 1e-9, "timestep {k}");
             assert!(a.rotation.angle_to(&b.rotation) < 1e-12, "timestep {k}");
