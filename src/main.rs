@@ -64,7 +64,8 @@ enum PoseRefinementArg {
     /// stay). Calibrated windows: the fused rig turned about the vertical (the base frame's, else
     /// the cameras' shared up) at one yaw rate per window, then each timestep's heading on its
     /// own (steps of at least 0.13 s); steps between timesteps whose cameras see their images
-    /// again are standstills, length 0 (with `--ego-length ground` or `images` also when off)
+    /// again (a run of them also end to end) are standstills: length 0, no turn (with
+    /// `--ego-length ground` or `images` also when off)
     Images,
 }
 

@@ -113,8 +113,9 @@ pub enum PoseRefinement {
     /// (`rigid::fuse_rig_timesteps`): held out Calib 93.7 to 94.8
     /// (docs/design-notes.md, "The rig's turn from the images"). In every
     /// calibrated window, steps between timesteps whose cameras see their
-    /// images again stand still (length 0; `photometric::step_motion`; with
-    /// `EgoLength::Images` or `Ground` also when refinement is off).
+    /// images again stand still (length 0, no turn; `photometric::step_motion`,
+    /// a run of them end to end too; with `EgoLength::Images` or `Ground`
+    /// also when refinement is off).
     #[default]
     Images,
 }
