@@ -54,7 +54,7 @@ pub fn observation(
         rig_from_cam.translation.vector /= scale;
     }
     let focal_per_width = frame
-        .rig_intrinsics
+        .raymap_intrinsics
         .as_ref()
         .filter(|k| k.width > 0)
         .map(|k| k.fx / k.width as f64);

@@ -208,6 +208,7 @@ fn decoded(
         timestamp_ns: timestep as u64 * 100_000_000,
         ref_from_cam: Isometry3::identity(),
         intrinsics: intrinsics.clone(),
+        raymap_intrinsics: Some(intrinsics.clone()),
         rig_from_cam,
         rig_intrinsics: Some(intrinsics),
         points_cam: Vec::new(),

@@ -386,6 +386,7 @@ mod tests {
                     timestamp_ns,
                     ref_from_cam: Isometry3::identity(),
                     intrinsics: intrinsics.clone(),
+                    raymap_intrinsics: None,
                     rig_from_cam: None,
                     rig_intrinsics: None,
                     points_cam: vec![[0.0, 0.0, 1.0], [0.1, 0.0, 2.0], [f32::NAN, 0.0, 1.0]],

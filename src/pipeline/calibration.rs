@@ -108,7 +108,7 @@ impl RigCalibrationEstimator {
                 samples.translations.push(rig_from_cam.translation.vector);
                 samples.frame_timestamps_ns.insert(frame.timestamp_ns);
             }
-            if let Some(k) = &frame.rig_intrinsics {
+            if let Some(k) = &frame.raymap_intrinsics {
                 samples.fx.push(k.fx);
                 samples.fy.push(k.fy);
             }

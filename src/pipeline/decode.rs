@@ -22,11 +22,20 @@ pub struct DecodedFrame {
     pub timestamp_ns: u64,
     /// Pose in the window's reference frame, in metres when `WindowCameras::metric`.
     pub ref_from_cam: Isometry3<f64>,
-    /// Estimated intrinsics at the source image size.
+    /// Intrinsics the frame is posed with, at the source image size: the
+    /// pose raymap's, else (rays that fit no pinhole camera) the log's or
+    /// an assumed field of view.
     pub intrinsics: Intrinsics,
+    /// The pose raymap's intrinsics at the source image size; None where
+    /// they could not be read off it. The rig calibration's focal lengths
+    /// and rig discovery's come from these: on the held-out logs without
+    /// metadata they are nearer the log's than the rig raymap's
+    /// (docs/design-notes.md, "Focal lengths from the pose raymap").
+    pub raymap_intrinsics: Option<Intrinsics>,
     /// Pose in the rig frame (reference camera) from the rig raymap, same units.
     pub rig_from_cam: Option<Isometry3<f64>>,
-    /// Estimated intrinsics from the rig raymap, at the source image size.
+    /// Estimated intrinsics from the rig raymap, at the source image size;
+    /// None where they could not be read off it.
     pub rig_intrinsics: Option<Intrinsics>,
     /// Valid (non-padding) pixels' points in this camera's frame, colours and confidence.
     pub points_cam: Vec<[f32; 3]>,
@@ -129,10 +138,10 @@ pub fn decode_window(
             .unwrap_or_else(|| assumed_fov_intrinsics(w as u32, h as u32));
         let decoded = Raymap::from_f32(w, h, &prediction.pose_raymap)
             .and_then(|raymap| recover_or_assume(&raymap, &weights, &fallback));
-        let pose = match decoded {
+        let (pose, pose_intrinsics_assumed) = match decoded {
             Ok((pose, assumed)) => {
                 assumed_intrinsics += assumed as usize;
-                pose
+                (pose, assumed)
             }
             Err(e) => {
                 failures.push(format!(
@@ -144,8 +153,7 @@ pub fn decode_window(
         };
         let rig_pose = Raymap::from_f32(w, h, &prediction.rig_raymap)
             .and_then(|raymap| recover_or_assume(&raymap, &weights, &fallback))
-            .ok()
-            .map(|(camera, _)| camera);
+            .ok();
         let cam_from_ref = pose.ref_from_cam.inverse();
         let mut points_cam = Vec::new();
         let mut colors = Vec::new();
@@ -174,8 +182,13 @@ pub fn decode_window(
             timestamp_ns: frame.timestamp_ns,
             ref_from_cam: pose.ref_from_cam,
             intrinsics: frame.letterbox.intrinsics_to_source(&pose.intrinsics),
-            rig_from_cam: rig_pose.as_ref().map(|r| r.ref_from_cam),
-            rig_intrinsics: rig_pose.map(|r| frame.letterbox.intrinsics_to_source(&r.intrinsics)),
+            // Fallback intrinsics are the log's (or assumed): reporting them would echo the log.
+            raymap_intrinsics: (!pose_intrinsics_assumed)
+                .then(|| frame.letterbox.intrinsics_to_source(&pose.intrinsics)),
+            rig_from_cam: rig_pose.as_ref().map(|(r, _)| r.ref_from_cam),
+            rig_intrinsics: rig_pose
+                .filter(|(_, assumed)| !assumed)
+                .map(|(r, _)| frame.letterbox.intrinsics_to_source(&r.intrinsics)),
             points_cam,
             colors,
             confidence,
@@ -229,4 +242,82 @@ fn metric_scale(frames: &[DecodedFrame], rig: &RigGeometry) -> Option<f64> {
     }
     ratios.sort_by(|x, y| x.total_cmp(y));
     Some(ratios[ratios.len() / 2])
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::FramePrediction;
+    use crate::rig::{Letterbox, WindowFrame};
+
+    const SIZE: u32 = 16;
+
+    /// One frame whose log calibration has focal `log_focal`, predicted with
+    /// the given pose and rig raymaps.
+    fn decoded_frame(log_focal: f64, pose_raymap: Vec<f32>, rig_raymap: Vec<f32>) -> WindowCameras {
+        let letterbox = Letterbox::new(SIZE, SIZE, SIZE, SIZE).expect("square letterbox");
+        let calibration = Intrinsics::centered(SIZE, SIZE, log_focal, log_focal);
+        let pixels = (SIZE * SIZE) as usize;
+        let window = RigWindow {
+            index: 0,
+            first_timestep: 0,
+            timesteps: vec![0],
+            frames: vec![WindowFrame {
+                camera: 0,
+                timestep: 0,
+                timestamp_ns: 0,
+                image: vec![0.5; 3 * pixels],
+                valid: vec![1; pixels],
+                letterbox,
+                source_intrinsics: Some(calibration.clone()),
+                model_intrinsics: Some(letterbox.intrinsics_to_model(&calibration)),
+                ref_from_cam_rig: None,
+                metadata: Default::default(),
+                colors: image::RgbImage::new(SIZE, SIZE),
+            }],
+        };
+        let prediction = FramePrediction {
+            height: SIZE as usize,
+            width: SIZE as usize,
+            pointmap: vec![1.0; 3 * pixels],
+            confidence: vec![1.0; pixels],
+            pose_raymap,
+            rig_raymap,
+        };
+        decode_window(&window, &[prediction], None).expect("one frame decodes")
+    }
+
+    fn pinhole_raymap(focal: f64) -> Vec<f32> {
+        let intrinsics = Intrinsics::centered(SIZE, SIZE, focal, focal);
+        Raymap::from_camera(&intrinsics, &Isometry3::identity()).to_f32()
+    }
+
+    #[test]
+    fn focal_lengths_are_read_off_each_raymap() {
+        let cameras = decoded_frame(20.0, pinhole_raymap(12.0), pinhole_raymap(9.0));
+        let frame = &cameras.frames[0];
+        let fx = |k: &Option<Intrinsics>| k.as_ref().map(|k| k.fx);
+        assert!((frame.intrinsics.fx - 12.0).abs() < 1e-6);
+        assert!(fx(&frame.raymap_intrinsics).is_some_and(|f| (f - 12.0).abs() < 1e-6));
+        assert!(fx(&frame.rig_intrinsics).is_some_and(|f| (f - 9.0).abs() < 1e-6));
+        assert_eq!(cameras.assumed_intrinsics, 0);
+    }
+
+    #[test]
+    fn rays_that_fit_no_pinhole_leave_no_estimate_to_echo_the_log() {
+        // A mirror image (rays' x flipped) is no rotation of a pinhole camera.
+        let mut mirrored = pinhole_raymap(12.0);
+        mirrored.chunks_mut(6).for_each(|ray| ray[0] = -ray[0]);
+        let cameras = decoded_frame(20.0, mirrored.clone(), mirrored);
+        assert_eq!(
+            cameras.assumed_intrinsics, 1,
+            "failures: {:?}",
+            cameras.failures
+        );
+        let frame = &cameras.frames[0];
+        // Posed with the log's calibration, which is not reported as an estimate.
+        assert!((frame.intrinsics.fx - 20.0).abs() < 1e-6);
+        assert!(frame.raymap_intrinsics.is_none());
+        assert!(frame.rig_intrinsics.is_none());
+    }
 }

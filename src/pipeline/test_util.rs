@@ -13,6 +13,7 @@ pub(crate) fn frame(timestep: usize, camera: usize, ref_from_cam: Isometry3<f64>
         timestamp_ns: timestep as u64,
         ref_from_cam,
         intrinsics: Intrinsics::centered(64, 64, 50.0, 50.0),
+        raymap_intrinsics: None,
         rig_from_cam: None,
         rig_intrinsics: None,
         points_cam: Vec::new(),
