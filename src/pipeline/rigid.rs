@@ -449,7 +449,7 @@ fn place_from_rig(
         let (turns, set) = best_step_turns(
             |turns| {
                 stretched_poses(
-                    &with_step_turns(&groups, anchor_group, &up, turns),
+                    &with_step_turns(&groups, anchor_group, &up, turns, &still),
                     anchor,
                     stretch,
                 )
@@ -459,7 +459,7 @@ fn place_from_rig(
             anchor_group,
         );
         if set > 0 {
-            groups = with_step_turns(&groups, anchor_group, &up, &turns);
+            groups = with_step_turns(&groups, anchor_group, &up, &turns, &still);
         }
         turn_steps_searched = durations
             .iter()
@@ -519,7 +519,6 @@ fn with_ramps_capped(
     stretch: f64,
 ) -> Vec<RigTimestep> {
     let n = groups.len();
-    let is_still = |k: usize| still.get(k).copied().unwrap_or(false);
     let reach = |seconds: f64| 0.5 * RAMP_ACCEL * seconds * seconds;
     // lengths[k]: the step from timestep k - 1 to k, as posed.
     let lengths: Vec<f64> = (0..n)
@@ -532,7 +531,7 @@ fn with_ramps_capped(
     // Pulling away: from the end of each standstill forwards.
     let mut rest: Option<(f64, f64)> = None; // (time at rest, distance since)
     for k in 1..n {
-        if is_still(k) {
+        if is_still(still, k) {
             rest = Some((groups[k].time, 0.0));
         } else if let Some((at, since)) = rest.as_mut() {
             capped[k] = capped[k].min((reach(groups[k].time - *at) - *since).max(0.0));
@@ -542,7 +541,7 @@ fn with_ramps_capped(
     // Braking: from the start of each standstill backwards.
     let mut rest: Option<(f64, f64)> = None;
     for k in (1..n).rev() {
-        if is_still(k) {
+        if is_still(still, k) {
             rest = Some((groups[k - 1].time, 0.0));
         } else if let Some((at, since)) = rest.as_mut() {
             capped[k] = capped[k].min((reach(*at - groups[k - 1].time) - *since).max(0.0));
@@ -679,12 +678,15 @@ fn split_still_runs(
 /// the anchor, and each step by the turn at its middle (the timestep before
 /// it plus half its own), so that the motion keeps its direction in the rig.
 /// Velocities are taken again from the new positions, and the rate of the
-/// heading's change is added to each timestep's angular velocity.
+/// heading's change is added to each timestep's angular velocity, except
+/// where the rig is at rest (`still`, as `with_standstills_held`): the rate
+/// there is its moving neighbours'.
 fn with_step_turns(
     groups: &[RigTimestep],
     anchor: usize,
     up: &Vector3<f64>,
     turns: &[f64],
+    still: &[bool],
 ) -> Vec<RigTimestep> {
     let turn = |k: usize| turns.get(k).copied().unwrap_or(0.0);
     let n = groups.len();
@@ -707,7 +709,12 @@ fn with_step_turns(
     let rates: Vec<(Vector3<f64>, f64)> = (0..n)
         .map(|k| {
             let (velocity, _) = rig_velocity(&turned, k);
-            (velocity, heading_rate(groups, &heading, k))
+            let rate = if at_rest(still, k) {
+                0.0
+            } else {
+                heading_rate(groups, &heading, k)
+            };
+            (velocity, rate)
         })
         .collect();
     for (group, (velocity, rate)) in turned.iter_mut().zip(rates) {
@@ -838,7 +845,7 @@ fn moving_times(groups: &[RigTimestep], still: &[bool]) -> Vec<f64> {
     for (k, group) in groups.iter().enumerate() {
         let time = match k {
             0 => group.time,
-            _ if still.get(k).copied().unwrap_or(false) => clock[k - 1],
+            _ if is_still(still, k) => clock[k - 1],
             _ => clock[k - 1] + group.time - groups[k - 1].time,
         };
         clock.push(time);
@@ -846,11 +853,15 @@ fn moving_times(groups: &[RigTimestep], still: &[bool]) -> Vec<f64> {
     clock
 }
 
-/// Whether timestep k begins or ends a standstill (`still[k]`: the step
-/// from k - 1 to k): the rig is at rest there.
+/// Whether the step from timestep k - 1 to k is a standstill (`still[k]`;
+/// steps beyond `still` are not).
+fn is_still(still: &[bool], k: usize) -> bool {
+    still.get(k).copied().unwrap_or(false)
+}
+
+/// Whether timestep k begins or ends a standstill: the rig is at rest there.
 fn at_rest(still: &[bool], k: usize) -> bool {
-    let is_still = |k: usize| still.get(k).copied().unwrap_or(false);
-    is_still(k) || is_still(k + 1)
+    is_still(still, k) || is_still(still, k + 1)
 }
 
 /// `groups` with each standstill's timestep farther from `anchor` given the
@@ -863,15 +874,14 @@ fn with_standstills_held(
     anchor: usize,
     still: &[bool],
 ) -> Vec<RigTimestep> {
-    let is_still = |k: usize| still.get(k).copied().unwrap_or(false);
     let mut held = groups.to_vec();
     for k in anchor + 1..held.len() {
-        if is_still(k) {
+        if is_still(still, k) {
             held[k].rotation = held[k - 1].rotation;
         }
     }
     for j in (0..anchor.min(held.len())).rev() {
-        if is_still(j + 1) {
+        if is_still(still, j + 1) {
             held[j].rotation = held[j + 1].rotation;
         }
     }
@@ -1320,6 +1330,16 @@ mod tests {
         assert!(turned[1].omega.norm() < 1e-12 && turned[2].omega.norm() < 1e-12);
         let gained = turned[0].rotation * (turned[0].omega - held[0].omega);
         assert!((gained - up * 0.2).norm() < 1e-9, "{gained:?}");
+        // Each step's own turn: the timesteps at rest do not take their moving
+        // neighbours' rate of heading change either.
+        let stepped = with_step_turns(&held, 0, &up, &[0.0, 0.1, 0.0, 0.1], &still);
+        assert!(stepped[1].omega.norm() < 1e-12 && stepped[2].omega.norm() < 1e-12);
+        assert!(stepped[3].omega.norm() > 1e-3, "{:?}", stepped[3].omega);
+        let unheld = with_step_turns(&held, 0, &up, &[0.0, 0.1, 0.0, 0.1], &[]);
+        assert!(
+            unheld[1].omega.norm() > 1e-3,
+            "without the standstill it turns"
+        );
     }
 
     #[test]
@@ -1367,7 +1387,7 @@ mod tests {
         let up = Vector3::z();
         // Each step turned by the rate times its duration is the turn at that rate.
         let rate = 0.3;
-        let per_step = with_step_turns(&groups, 1, &up, &[0.0, 0.15, 0.15, 0.15]);
+        let per_step = with_step_turns(&groups, 1, &up, &[0.0, 0.15, 0.15, 0.15], &[]);
         let at_rate = turned_groups(&groups, 1, &up, rate, &[]);
         for (k, (a, b)) in per_step.iter().zip(&at_rate).enumerate() {
             assert!((a.position - b.position).norm() < 1e-9, "timestep {k}");
@@ -1379,7 +1399,7 @@ mod tests {
         // One way and back, as in a lane change: the headings add up from the
         // anchor (backwards too) and each step points along its middle heading.
         let turns = [0.0, 0.2, -0.1, -0.1];
-        let changed = with_step_turns(&groups, 1, &up, &turns);
+        let changed = with_step_turns(&groups, 1, &up, &turns, &[]);
         let headings = [-0.2, 0.0, -0.1, -0.2];
         for (k, group) in changed.iter().enumerate() {
             let expected = UnitQuaternion::from_scaled_axis(up * headings[k]);
@@ -1393,7 +1413,10 @@ mod tests {
             assert!((step - heading * 5.0).norm() < 1e-9, "step {k}: {step:?}");
         }
         // No turns leave the trajectory as it was.
-        for (a, b) in with_step_turns(&groups, 1, &up, &[]).iter().zip(&groups) {
+        for (a, b) in with_step_turns(&groups, 1, &up, &[], &[])
+            .iter()
+            .zip(&groups)
+        {
             assert!((a.position - b.position).norm() < 1e-12);
             assert!(a.rotation.angle_to(&b.rotation) < 1e-12);
             assert!((a.omega - b.omega).norm() < 1e-12);
