@@ -871,6 +871,14 @@ fn run(cli: Cli) -> Result<()> {
                         run.road_steps_set, run.road_steps
                     );
                 }
+                if run.road_steps_held > 0 {
+                    println!(
+                        "step lengths held to speeds a car reaches from the window before ({} m/s^2, +-{} m/s): {} step(s)",
+                        rig3r::pipeline::rigid::RAMP_ACCEL,
+                        rig3r::pipeline::rigid::SPEED_SLACK,
+                        run.road_steps_held
+                    );
+                }
             }
             if run.still_steps > 0 {
                 println!(

@@ -239,6 +239,10 @@ pub struct ProcessReport {
     /// whose own length the road's images were asked for, and those they set.
     pub road_steps: usize,
     pub road_steps_set: usize,
+    /// Steps between timesteps of those windows then held to a speed a car
+    /// reaches from the window before's (docs/design-notes.md, "Speed
+    /// carried between windows").
+    pub road_steps_held: usize,
     /// Steps between timesteps whose images say the rig stood still, placed
     /// at length 0: in calibrated windows, and in windows placed as a rig
     /// by channel (`--metadata none`).
@@ -619,6 +623,8 @@ pub fn process_scanned_with_sink(
         base_is_vehicle: options.self_calibration.is_none(),
         road_steps: 0,
         road_steps_set: 0,
+        road_steps_held: 0,
+        last_speed: None,
         still_steps: 0,
         turn_steps: 0,
         turn_steps_set: 0,
@@ -781,6 +787,7 @@ pub fn process_scanned_with_sink(
         ),
         road_steps: state.road_steps,
         road_steps_set: state.road_steps_set,
+        road_steps_held: state.road_steps_held,
         still_steps: state.still_steps,
         turn_steps: state.turn_steps,
         turn_steps_set: state.turn_steps_set,
@@ -945,6 +952,10 @@ fn run_record(report: &ProcessReport) -> BTreeMap<String, String> {
             "road_steps_set".to_string(),
             format!("{}/{}", report.road_steps_set, report.road_steps),
         ),
+        (
+            "road_steps_held".to_string(),
+            report.road_steps_held.to_string(),
+        ),
         ("still_steps".to_string(), report.still_steps.to_string()),
         (
             "turn_steps_set".to_string(),
@@ -1003,6 +1014,10 @@ struct RunState {
     /// Steps between timesteps the road's images searched, and set.
     road_steps: usize,
     road_steps_set: usize,
+    /// Steps the speed of the window before held (`rigid::fuse_rig_timesteps`).
+    road_steps_held: usize,
+    /// The last window's speed, where the road set its steps.
+    last_speed: Option<rigid::RigSpeed>,
     still_steps: usize,
     /// Steps between timesteps of turned windows the images searched for their
     /// own turn, and set.
@@ -1159,7 +1174,11 @@ impl RunState {
                 // Wherever the images refine anything: a standstill needs no depth.
                 self.pose_refinement == PoseRefinement::Images
                     || self.ego_length != EgoLength::Gain,
+                self.last_speed,
             );
+            // Windows come in log order; one without the road's steps leaves the last speed.
+            self.last_speed = fused.speed.or(self.last_speed);
+            self.road_steps_held += fused.steps_held;
             self.rig_fused_frames += fused.frames as u64;
             self.photometric_stretches.extend(fused.photometric_stretch);
             self.ground_depth_scales.extend(fused.depth_scale);

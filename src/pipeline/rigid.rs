@@ -48,6 +48,10 @@ use super::photometric::{
 /// With `standstills`, steps between timesteps whose cameras see their
 /// images again are placed at length 0 first, whatever sets the length
 /// (`photometric::step_motion`; docs/design-notes.md, "Standstills").
+///
+/// With `previous_speed` (the run's window before, `Placement::speed`), the
+/// road's step lengths are then held to speeds a car can reach from it
+/// ([`with_speed_continued`]).
 pub fn fuse_rig_timesteps(
     cameras: &mut WindowCameras,
     window: &RigWindow,
@@ -55,6 +59,7 @@ pub fn fuse_rig_timesteps(
     photometric: Option<PhotoDepth>,
     turn_up: Option<Vector3<f64>>,
     standstills: bool,
+    previous_speed: Option<RigSpeed>,
 ) -> Placement {
     if !cameras.metric {
         return Placement::default();
@@ -111,6 +116,7 @@ pub fn fuse_rig_timesteps(
             greys.as_deref(),
             search_steps,
             turn_up.zip(turn_views.as_deref().or(views.as_deref())),
+            previous_speed,
         )
     }
 }
@@ -248,6 +254,7 @@ fn stretched_poses(groups: &[RigTimestep], anchor: Vector3<f64>, stretch: f64) -
 /// timesteps' fused poses: camera i is placed from the rig at its own time
 /// t_i, position `P + v (t_i - mean t)` and rotation `R exp(w (t_i - mean t))`
 /// (a 20 deg/s turn is 0.5 deg in 25 ms).
+#[allow(clippy::too_many_arguments)]
 fn place_from_rig(
     frames: &mut [DecodedFrame],
     mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
@@ -256,6 +263,7 @@ fn place_from_rig(
     greys: Option<&[Option<GreyImage>]>,
     search_steps: bool,
     turn: Option<(Vector3<f64>, &[Option<PhotoView>])>,
+    previous_speed: Option<RigSpeed>,
 ) -> Placement {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
     let mut timesteps: BTreeMap<usize, Vec<(usize, Isometry3<f64>)>> = BTreeMap::new();
@@ -477,6 +485,23 @@ fn place_from_rig(
         // The report gives the pass that set more steps (each returns a count).
         steps_set = steps_set.max(set);
     }
+    // A car's speed changes at most so fast: the road's steps are held to what
+    // it can reach from the window before (docs/design-notes.md, "Speed
+    // carried between windows").
+    let (mut speed, mut steps_held) = (None, 0);
+    if road_views.is_some() {
+        let held;
+        (groups, held) = with_speed_continued(
+            &groups,
+            anchor_group,
+            &still,
+            stretch,
+            first_ns,
+            previous_speed,
+        );
+        steps_held = held;
+        speed = median_speed(&groups, &still, stretch, first_ns);
+    }
     // A step beside a standstill starts or ends one: at most what braking or
     // pulling away covers in it, whatever the searches chose.
     if steps_still > 0 {
@@ -498,14 +523,17 @@ fn place_from_rig(
         steps_still,
         turn_steps_searched,
         turn_steps_set,
+        speed,
+        steps_held,
     }
 }
 
 /// The largest acceleration (m/s^2) of a car braking to a standstill or
 /// pulling away from one, for the steps beside a standstill: about half a
 /// g, harder than ordinary braking and gentler than an emergency stop
-/// (docs/design-notes.md, "Standstills").
-const RAMP_ACCEL: f64 = 5.0;
+/// (docs/design-notes.md, "Standstills"). The speed carried between
+/// windows changes at most this fast too ([`with_speed_continued`]).
+pub const RAMP_ACCEL: f64 = 5.0;
 
 /// `groups` with the steps on either side of each standstill (`still`)
 /// no longer than a car covers pulling away from rest or braking to it: at
@@ -560,6 +588,105 @@ fn with_ramps_capped(
         })
         .collect();
     with_step_factors(groups, anchor, &factors)
+}
+
+/// The speed slack (m/s) of [`with_speed_continued`] beyond what
+/// [`RAMP_ACCEL`] reaches: the window before's own speed is an estimate.
+pub const SPEED_SLACK: f64 = 1.0;
+
+/// How long (s) the window before's speed still tells anything.
+const SPEED_MEMORY_S: f64 = 3.0;
+
+/// Each moving step's speed (timesteps `groups[k - 1]` to `groups[k]`,
+/// stretched by `stretch`, in m/s) as time `t` (seconds from
+/// `first_ns`, the window's first frame) at its middle.
+fn step_speeds(groups: &[RigTimestep], still: &[bool], stretch: f64) -> Vec<Option<(f64, f64)>> {
+    (0..groups.len())
+        .map(|k| {
+            if k == 0 || is_still(still, k) {
+                return None;
+            }
+            let duration = groups[k].time - groups[k - 1].time;
+            (duration > 0.0).then(|| {
+                (
+                    0.5 * (groups[k].time + groups[k - 1].time),
+                    (groups[k].position - groups[k - 1].position).norm() * stretch / duration,
+                )
+            })
+        })
+        .collect()
+}
+
+/// `groups` with each moving step's speed held within what a car reaches
+/// from `previous` (the window before's speed) at [`RAMP_ACCEL`] in the
+/// time between them, plus [`SPEED_SLACK`]; and how many steps it held. A
+/// window's road search can settle on a length a few times off where its
+/// curve has two minima (docs/design-notes.md, "Speed carried between
+/// windows"); the car's speed a second before says which is possible.
+/// Nothing is held without `previous` or where it is more than
+/// [`SPEED_MEMORY_S`] away.
+fn with_speed_continued(
+    groups: &[RigTimestep],
+    anchor: usize,
+    still: &[bool],
+    stretch: f64,
+    first_ns: u64,
+    previous: Option<RigSpeed>,
+) -> (Vec<RigTimestep>, usize) {
+    let Some(previous) = previous else {
+        return (groups.to_vec(), 0);
+    };
+    let mut factors = vec![1.0; groups.len()];
+    let mut held = 0;
+    for (k, step) in step_speeds(groups, still, stretch).into_iter().enumerate() {
+        let Some((middle, speed)) = step else {
+            continue;
+        };
+        let at_ns = first_ns as f64 + middle * 1e9;
+        let apart_s = ((at_ns - previous.timestamp_ns as f64) * 1e-9).abs();
+        if apart_s > SPEED_MEMORY_S || speed <= 1e-9 {
+            continue;
+        }
+        let reach = RAMP_ACCEL * apart_s + SPEED_SLACK;
+        let possible = speed.clamp(
+            (previous.metres_per_s - reach).max(0.0),
+            previous.metres_per_s + reach,
+        );
+        if possible != speed {
+            factors[k] = possible / speed;
+            held += 1;
+        }
+    }
+    if held == 0 {
+        return (groups.to_vec(), 0);
+    }
+    (with_step_factors(groups, anchor, &factors), held)
+}
+
+/// The median speed over a window's steps (standing ones at 0) at the
+/// window's middle; None with fewer than two timesteps.
+fn median_speed(
+    groups: &[RigTimestep],
+    still: &[bool],
+    stretch: f64,
+    first_ns: u64,
+) -> Option<RigSpeed> {
+    let n = groups.len();
+    let speeds = step_speeds(groups, still, stretch)
+        .into_iter()
+        .enumerate()
+        .skip(1)
+        .filter_map(|(k, step)| match step {
+            Some((_, speed)) => Some(speed),
+            None if is_still(still, k) => Some(0.0),
+            None => None,
+        });
+    let metres_per_s = median(speeds)?;
+    let middle = 0.5 * (groups.first()?.time + groups.get(n.checked_sub(1)?)?.time);
+    Some(RigSpeed {
+        timestamp_ns: first_ns + (middle * 1e9).round() as u64,
+        metres_per_s,
+    })
 }
 
 /// Per step between timesteps (index k: from k - 1 to k; index 0 is no
@@ -800,6 +927,21 @@ pub struct Placement {
     /// (`photometric::best_step_turns`), and those they set.
     pub turn_steps_searched: usize,
     pub turn_steps_set: usize,
+    /// Where the road set the steps: the window's median speed over its
+    /// steps (standing ones at 0), for the next window
+    /// ([`with_speed_continued`]).
+    pub speed: Option<RigSpeed>,
+    /// Steps whose length the speed of the window before held.
+    pub steps_held: usize,
+}
+
+/// A rig's speed at a time: what one window tells the next.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RigSpeed {
+    /// Log time, ns.
+    pub timestamp_ns: u64,
+    /// m/s.
+    pub metres_per_s: f64,
 }
 
 /// `groups` turned about `up` (the window frame's vertical) at `rate` rad/s
@@ -1081,7 +1223,7 @@ mod tests {
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None, None).frames,
             8
         );
         assert_eq!(frames[8].ref_from_cam, loner);
@@ -1123,7 +1265,7 @@ mod tests {
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 2.0, None, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 2.0, None, None, false, None, None).frames,
             6
         );
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
@@ -1168,7 +1310,7 @@ mod tests {
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None, None).frames,
             12
         );
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
@@ -1187,6 +1329,64 @@ mod tests {
                 omega: Vector3::zeros(),
             })
             .collect()
+    }
+
+    #[test]
+    fn a_step_far_faster_than_the_window_before_is_held_to_what_a_car_reaches() {
+        // 10 m/s throughout, but the road wrote the second step (timesteps 1
+        // to 2) three times too long: 30 m/s.
+        let mut groups = straight_at_10_m_s();
+        for group in &mut groups[2..] {
+            group.position.x += 10.0;
+        }
+        let first_ns = 5_000_000_000;
+        let speeds = |groups: &[RigTimestep]| -> Vec<f64> {
+            step_speeds(groups, &[], 1.0)
+                .iter()
+                .flatten()
+                .map(|(_, speed)| *speed)
+                .collect()
+        };
+        assert_eq!(speeds(&groups), vec![10.0, 30.0, 10.0]);
+        // Nothing to go by without a window before, or one long ago.
+        let (unheld, held) = with_speed_continued(&groups, 0, &[], 1.0, first_ns, None);
+        assert_eq!((speeds(&unheld), held), (vec![10.0, 30.0, 10.0], 0));
+        let long_ago = RigSpeed {
+            timestamp_ns: 0,
+            metres_per_s: 10.0,
+        };
+        let (unheld, held) = with_speed_continued(&groups, 0, &[], 1.0, first_ns, Some(long_ago));
+        assert_eq!((speeds(&unheld), held), (vec![10.0, 30.0, 10.0], 0));
+        // 10 m/s half a second before the window: the second step's middle is
+        // 1.25 s after it, so at most 10 + 5 * 1.25 + 1 m/s.
+        let before = RigSpeed {
+            timestamp_ns: first_ns - 500_000_000,
+            metres_per_s: 10.0,
+        };
+        let (continued, held) = with_speed_continued(&groups, 0, &[], 1.0, first_ns, Some(before));
+        assert_eq!(held, 1);
+        let continued_speeds = speeds(&continued);
+        assert!(
+            (continued_speeds[1] - 17.25).abs() < 1e-9,
+            "{continued_speeds:?}"
+        );
+        assert!(
+            (continued_speeds[0] - 10.0).abs() < 1e-9 && (continued_speeds[2] - 10.0).abs() < 1e-9
+        );
+        // The anchor stays; the timesteps beyond the held step move back with it.
+        assert!((continued[0].position - groups[0].position).norm() < 1e-12);
+        assert!((continued[3].position.x - (15.0 + 3.625)).abs() < 1e-9);
+        // A window that keeps to what a car can do is left as it was.
+        let steady = straight_at_10_m_s();
+        let (same, held) = with_speed_continued(&steady, 0, &[], 1.0, first_ns, Some(before));
+        assert_eq!(held, 0);
+        assert_eq!(speeds(&same), vec![10.0, 10.0, 10.0]);
+        // The next window is told the median speed, standing steps at 0, at the window's middle.
+        let speed = median_speed(&steady, &[], 1.0, first_ns).expect("three steps");
+        assert_eq!(speed.timestamp_ns, first_ns + 750_000_000);
+        assert!((speed.metres_per_s - 10.0).abs() < 1e-9);
+        let standing = median_speed(&steady, &[false, true, true, false], 1.0, first_ns);
+        assert_eq!(standing.map(|s| s.metres_per_s), Some(0.0));
     }
 
     #[test]
@@ -1451,7 +1651,7 @@ mod tests {
             ((1, 0), Isometry3::identity()),
         ]);
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None).frames,
+            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None, None).frames,
             0
         );
         assert_eq!(frames[0].ref_from_cam, own);
