@@ -38,8 +38,9 @@ enum EgoLengthArg {
     Images,
     /// As images, with the depth of a flat road at z = 0 of the log's base frame instead of the
     /// model's (pixels looking down at the road only), then each step between timesteps its own
-    /// length from the road (the best poses); the gain where the log has no base frame or the
-    /// images do not settle it
+    /// length from the road, held to a speed the car reaches from the window before's at
+    /// 5 m/s^2 (the best poses); the gain where the log has no base frame or the images do not
+    /// settle it
     Ground,
 }
 

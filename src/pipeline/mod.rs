@@ -143,7 +143,8 @@ pub enum EgoLength {
     /// model's own road lies there too (`rigid::ground_depth_scale`). Then
     /// each step between timesteps gets its own length from the road
     /// (`photometric::best_step_factors`): the model's steps barely follow
-    /// the true ones. The default since 2026-12-23: held out Calib 94.8
+    /// the true ones; each then held to a speed the car reaches from the
+    /// window before's (`rigid::fuse_rig_timesteps`). The default since 2026-12-23: held out Calib 94.8
     /// (gain) to 96.2, the sample log 73.1 to 92.1 (docs/design-notes.md,
     /// "Step lengths from the road"). Where the base frame is unknown (no
     /// extrinsics, or a rig discovered by a first pass) or the images do not

@@ -488,20 +488,21 @@ fn place_from_rig(
     // A car's speed changes at most so fast: the road's steps are held to what
     // it can reach from the window before (docs/design-notes.md, "Speed
     // carried between windows").
-    let (mut speed, mut steps_held) = (None, 0);
-    if road_views.is_some() {
-        let held;
-        (groups, held) = with_speed_continued(
-            &groups,
-            anchor_group,
-            &still,
-            stretch,
-            first_ns,
-            previous_speed,
-        );
-        steps_held = held;
-        speed = median_speed(&groups, &still, stretch, first_ns);
-    }
+    let (speed, steps_held) = match road_views {
+        Some(_) => {
+            let held;
+            (groups, held) = with_speed_continued(
+                &groups,
+                anchor_group,
+                &still,
+                stretch,
+                first_ns,
+                previous_speed,
+            );
+            (median_speed(&groups, &still, stretch, first_ns), held)
+        }
+        None => (None, 0),
+    };
     // A step beside a standstill starts or ends one: at most what braking or
     // pulling away covers in it, whatever the searches chose.
     if steps_still > 0 {
@@ -597,9 +598,9 @@ pub const SPEED_SLACK: f64 = 1.0;
 /// How long (s) the window before's speed still tells anything.
 const SPEED_MEMORY_S: f64 = 3.0;
 
-/// Each moving step's speed (timesteps `groups[k - 1]` to `groups[k]`,
-/// stretched by `stretch`, in m/s) as time `t` (seconds from
-/// `first_ns`, the window's first frame) at its middle.
+/// Per step k (timesteps `groups[k - 1]` to `groups[k]`, stretched by
+/// `stretch`): its middle time (seconds from the window's first frame) and
+/// speed (m/s); None for index 0, standing steps and steps of no duration.
 fn step_speeds(groups: &[RigTimestep], still: &[bool], stretch: f64) -> Vec<Option<(f64, f64)>> {
     (0..groups.len())
         .map(|k| {
