@@ -672,7 +672,6 @@ fn median_speed(
     stretch: f64,
     first_ns: u64,
 ) -> Option<RigSpeed> {
-    let n = groups.len();
     let speeds = step_speeds(groups, still, stretch)
         .into_iter()
         .enumerate()
@@ -683,7 +682,7 @@ fn median_speed(
             None => None,
         });
     let metres_per_s = median(speeds)?;
-    let middle = 0.5 * (groups.first()?.time + groups.get(n.checked_sub(1)?)?.time);
+    let middle = 0.5 * (groups.first()?.time + groups.last()?.time);
     Some(RigSpeed {
         timestamp_ns: first_ns + (middle * 1e9).round() as u64,
         metres_per_s,
