@@ -115,6 +115,30 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
         "constant-velocity reference mAA {straight}"
     );
 
+    // The whole stitched trajectory of the pose log is the truth, in metres: every
+    // window was exact, so stitching added nothing (the rig estimated by channel
+    // takes up a little of the trigger skew as a turn: 0.1 degrees). Driving
+    // straight at the wrong speed ends metres off.
+    for row in report.trajectory.iter().filter(|r| r.metadata != "-") {
+        let m = row.metrics.unwrap_or_else(|| panic!("{row:?}"));
+        assert_eq!((row.logs, row.metric_logs), (1, 1), "{row:?}");
+        assert!(m.ate_m < 0.01 && m.ate_metric_m.unwrap() < 0.01, "{row:?}");
+        assert!((m.length_ratio - 1.0).abs() < 1e-3, "{row:?}");
+        assert!(m.rotation_median_deg < 0.2, "{row:?}");
+        assert!(m.path_m > 20.0, "3 s at 10 m/s: {row:?}");
+    }
+    let ahead = report
+        .trajectory
+        .iter()
+        .find(|r| r.metadata == "-")
+        .and_then(|r| r.metrics)
+        .unwrap();
+    assert!(
+        (ahead.length_ratio - speed / cruise).abs() < 0.05,
+        "{ahead:?}"
+    );
+    assert!(ahead.ate_metric_m.unwrap() > 1.0, "{ahead:?}");
+
     // Points: scored, finite (the double's pointmap is not the scene, so no bound on the value).
     for row in &report.points {
         let m = row.metrics.unwrap();
@@ -135,6 +159,7 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
     // Machines get the same numbers.
     let json = serde_json::to_value(&report).unwrap();
     assert!(json["pose"].as_array().unwrap().len() >= 7);
+    assert!(json["trajectory"][0]["metrics"]["ate_m"].is_number());
     assert!(report.time.iter().all(|t| t.total_s_per_window > 0.0));
 }
 

@@ -2,7 +2,9 @@
 //! print the paper's tables (§4): pose RRA/RTA/mAA for Unstr (metadata none),
 //! Calib (all) and each metadata field alone (Tables 1 and 5), pointmap
 //! accuracy / completeness / Chamfer (Table 2), rig discovery on 1/3/5/7
-//! camera rigs (Fig. 5a), and the wall time per window.
+//! camera rigs (Fig. 5a), and the wall time per window. Beyond the paper,
+//! each whole log's stitched trajectory as `process` writes it (metres;
+//! [`super::trajectory`]).
 //!
 //! Protocol, per window of the pipeline (up to 24 frames, as the paper's
 //! samples):
@@ -37,6 +39,7 @@ use super::metrics::{
     pose_pair_errors, rig_id_accuracy, rig_maa, translation_accuracy_by_timestep, MetricsError,
     PointMetrics, PoseMetrics,
 };
+use super::trajectory::{mean_trajectory, trajectory_metrics, TrajectoryFrame, TrajectoryMetrics};
 use super::truth::GroundTruth;
 use crate::discovery::DiscoveryConfig;
 use crate::geometry::{chordal_mean, umeyama_sim3, Sim3};
@@ -307,6 +310,18 @@ pub struct PointRow {
     pub windows: usize,
 }
 
+/// A whole-log trajectory row: each log's stitched trajectory, as `process`
+/// writes it, against the truth; figures averaged over logs.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrajectoryRow {
+    pub method: String,
+    pub metadata: String,
+    pub metrics: Option<TrajectoryMetrics>,
+    pub logs: usize,
+    /// Logs whose run was metric (their `ate_metric_m` is in the mean).
+    pub metric_logs: usize,
+}
+
 #[derive(Debug, Clone, Serialize)]
 pub struct DiscoveryRow {
     pub cameras: usize,
@@ -337,6 +352,8 @@ pub struct EvalReport {
     pub logs: Vec<String>,
     pub pose: Vec<PoseRow>,
     pub points: Vec<PointRow>,
+    /// Beyond the paper: each log's whole stitched trajectory.
+    pub trajectory: Vec<TrajectoryRow>,
     pub discovery: Vec<DiscoveryRow>,
     /// The clustering the discovery rows used (the model directory's
     /// `discovery.json`, else the defaults).
@@ -465,12 +482,24 @@ struct RunScores {
     rig_maa: Vec<f64>,
     clusters: Vec<usize>,
     model_s: Vec<f64>,
+    /// Per log: the whole stitched trajectory (the velocity reference's in
+    /// the references' scores).
+    trajectory: Vec<TrajectoryMetrics>,
     notes: Vec<String>,
 }
 
 struct EvalSink<'a> {
     truth: &'a GroundTruth,
     scores: RunScores,
+    /// The run's frames as `process` writes them (stitched), with their truth.
+    written: Vec<TrajectoryFrame>,
+    /// Whether the run is metric (its first window's, as the stitcher's world).
+    metric: Option<bool>,
+    /// With `references`: the straight-ahead guess over the whole log, from
+    /// the first window's first frame (its time and base pose), for every
+    /// frame of every window.
+    ahead_over_log: BTreeMap<(usize, u64), TrajectoryFrame>,
+    ahead_start: Option<(u64, Isometry3<f64>)>,
     references: bool,
     points: bool,
     confidence_threshold: f32,
@@ -500,6 +529,17 @@ impl EvalSink<'_> {
                     .get(&(frame.timestep, frame.camera))
                     .map_or_else(missing_pose, |d| d.ref_from_cam),
             );
+        }
+        self.metric.get_or_insert(output.cameras.metric);
+        for placed in output.placed {
+            if let Some(truth) = truth.world_from_cam(placed.camera, placed.timestamp_ns) {
+                self.written.push(TrajectoryFrame {
+                    camera: placed.camera,
+                    timestamp_ns: placed.timestamp_ns,
+                    written: output.world_from_first * placed.world_from_cam,
+                    truth,
+                });
+            }
         }
         match pose_metrics_by_timestep(&predicted, &expected, &timesteps) {
             Ok(mut m) => {
@@ -569,6 +609,8 @@ impl EvalSink<'_> {
         let mut still = Vec::new();
         let mut moving = Vec::new();
         let speed = reference_speed_mps();
+        // Over the whole log the guess drives on from the log's first frame.
+        let (log_t0, log_base0) = *self.ahead_start.get_or_insert((t0, world_from_base0));
         for frame in &output.window.frames {
             let (Some(gt), Some(base_from_cam)) = (
                 truth.world_from_cam(frame.camera, frame.timestamp_ns),
@@ -583,6 +625,17 @@ impl EvalSink<'_> {
             moving.push(
                 world_from_base0 * Isometry3::translation(speed * dt, 0.0, 0.0) * base_from_cam,
             );
+            let since_start = (frame.timestamp_ns as f64 - log_t0 as f64) * 1e-9;
+            self.ahead_over_log
+                .entry((frame.camera, frame.timestamp_ns))
+                .or_insert(TrajectoryFrame {
+                    camera: frame.camera,
+                    timestamp_ns: frame.timestamp_ns,
+                    written: log_base0
+                        * Isometry3::translation(speed * since_start, 0.0, 0.0)
+                        * base_from_cam,
+                    truth: gt,
+                });
         }
         if let Ok(mut m) = pose_metrics_by_timestep(&still, &expected, &timesteps) {
             m.ego_motion_scale = ego_motion_scale(&still, &expected, &timesteps);
@@ -956,6 +1009,10 @@ fn evaluate_loaded(
                 references: first_pose_run,
                 points: role.pose && scores_points(label),
                 confidence_threshold: options.confidence_threshold,
+                written: Vec::new(),
+                metric: None,
+                ahead_over_log: BTreeMap::new(),
+                ahead_start: None,
             };
             let process_options = ProcessOptions {
                 metadata: Some(selection),
@@ -1020,6 +1077,27 @@ fn evaluate_loaded(
                 report.times.total_s
             ));
             let mut scores = sink.scores;
+            if role.pose {
+                let mut whole_log =
+                    |frames: &[TrajectoryFrame], metric, what: &str| match trajectory_metrics(
+                        frames, metric,
+                    ) {
+                        Ok(m) => Some(m),
+                        Err(e) => {
+                            scores
+                                .notes
+                                .push(format!("{what}trajectory over the log: {e}"));
+                            None
+                        }
+                    };
+                let written = whole_log(&sink.written, sink.metric.unwrap_or(false), "");
+                scores.trajectory.extend(written);
+                if first_pose_run {
+                    let ahead: Vec<TrajectoryFrame> = sink.ahead_over_log.into_values().collect();
+                    let reference = whole_log(&ahead, true, "straight-ahead reference: ");
+                    references.trajectory.extend(reference);
+                }
+            }
             for note in scores.notes.drain(..) {
                 notes.push(format!("{} metadata {label}: {note}", path.display()));
             }
@@ -1052,6 +1130,7 @@ fn evaluate_loaded(
                 let entry = by_setting.entry(label).or_default();
                 entry.0.pose.append(&mut scores.pose);
                 entry.0.points.append(&mut scores.points);
+                entry.0.trajectory.append(&mut scores.trajectory);
                 entry.0.model_s.append(&mut scores.model_s);
                 entry.1 += 1;
                 entry.2 += report.times.total_s;
@@ -1065,7 +1144,16 @@ fn evaluate_loaded(
     }
     let mut pose = Vec::new();
     let mut points = Vec::new();
+    let mut trajectory = Vec::new();
     let mut time = Vec::new();
+    let trajectory_row =
+        |method: String, metadata: &str, logs: &[TrajectoryMetrics]| TrajectoryRow {
+            method,
+            metadata: metadata.to_string(),
+            metrics: mean_trajectory(logs),
+            logs: logs.len(),
+            metric_logs: logs.iter().filter(|m| m.ate_metric_m.is_some()).count(),
+        };
     for Setting { label, method, .. } in settings() {
         let Some((scores, logs, total_s, windows)) = by_setting.get(label) else {
             continue;
@@ -1086,6 +1174,11 @@ fn evaluate_loaded(
                 windows: scores.points.len(),
             });
         }
+        trajectory.push(trajectory_row(
+            method.to_string(),
+            label,
+            &scores.trajectory,
+        ));
         time.push(TimeRow {
             metadata: label.to_string(),
             windows: *windows,
@@ -1107,6 +1200,11 @@ fn evaluate_loaded(
                 logs: reference_logs,
             });
         }
+        trajectory.push(trajectory_row(
+            velocity_reference_name(),
+            "-",
+            &references.trajectory,
+        ));
     }
     let discovery = by_rig
         .iter()
@@ -1135,6 +1233,7 @@ fn evaluate_loaded(
             .collect(),
         pose,
         points,
+        trajectory,
         discovery,
         discovery_config,
         time,
@@ -1272,6 +1371,54 @@ impl fmt::Display for EvalReport {
                 cell(m.map(|m| m.completeness), 8, 3),
                 cell(m.map(|m| m.chamfer), 8, 3),
                 row.windows
+            )?;
+        }
+        writeln!(f)?;
+        writeln!(
+            f,
+            "Trajectory over each whole log (not in the paper): the windows stitched, as process writes them; camera centres against the truth, mean over logs"
+        )?;
+        writeln!(
+            f,
+            "ATE: RMS centre error (m) after the best similarity, % of the path; length: written over true; rot.med: deg, orientations after their best common turn; metric ATE: after the best rigid motion alone (metric runs)"
+        )?;
+        let names: Vec<String> = self
+            .trajectory
+            .iter()
+            .map(|row| format!("{} ({})", row.method.trim(), row.metadata))
+            .collect();
+        let width = names
+            .iter()
+            .map(|n| n.chars().count())
+            .max()
+            .unwrap_or(0)
+            .max(48);
+        writeln!(
+            f,
+            "{:<width$} {:>5} {:>7} {:>7} {:>6} {:>6} {:>7} {:>10} {:>6}",
+            "method (metadata)",
+            "logs",
+            "path m",
+            "ATE m",
+            "ATE %",
+            "length",
+            "rot.med",
+            "metric ATE",
+            "frames"
+        )?;
+        for (row, name) in self.trajectory.iter().zip(&names) {
+            let m = row.metrics.as_ref();
+            writeln!(
+                f,
+                "{name:<width$} {:>5} {} {} {} {} {} {} {:>6}",
+                row.logs,
+                cell(m.map(|m| m.path_m), 7, 1),
+                cell(m.map(|m| m.ate_m), 7, 2),
+                cell(m.and_then(|m| m.ate_percent), 6, 1),
+                cell(m.map(|m| m.length_ratio), 6, 2),
+                cell(m.map(|m| m.rotation_median_deg), 7, 1),
+                cell(m.and_then(|m| m.ate_metric_m), 10, 2),
+                m.map_or(0, |m| m.frames)
             )?;
         }
         writeln!(f)?;
