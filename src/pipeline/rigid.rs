@@ -380,7 +380,9 @@ fn place_from_rig(
     // The turn is searched at the gain's length: where the images then choose
     // the length, they do so on the turned trajectory.
     let turn_clock = std::time::Instant::now();
-    let yaw_rate = match (turn, anchor) {
+    let step_seconds: Vec<f64> = groups.windows(2).map(|w| w[1].time - w[0].time).collect();
+    let window_turn = window_turn_views(turn, views.filter(|_| search_steps), &step_seconds);
+    let yaw_rate = match (window_turn, anchor) {
         (Some((up, turn_views)), Some(anchor)) if groups.len() > 1 => best_yaw_rate(
             |rate| {
                 stretched_poses(
@@ -526,6 +528,27 @@ fn place_from_rig(
         turn_steps_set,
         speed,
         steps_held,
+    }
+}
+
+/// The views the window's one yaw rate is searched through: the road's
+/// (`road_views`, where the road sets the steps) for a window whose steps
+/// are all shorter than [`MIN_TURN_STEP_S`] (10 Hz: too short for their own
+/// turn), else the turn's own (the model's depth). Such a window turns so
+/// little that the model's depth, a few percent off, tilts its turn: through
+/// it the 10 Hz sample log's heading drifted 37 degrees to the left in 15 s.
+/// The road's depth is right where the road is flat, and its pixels overlap
+/// from one short step to the next; over 2 Hz steps the model's depth turns
+/// better (docs/design-notes.md, "A short window's turn through the road").
+fn window_turn_views<'a>(
+    turn: Option<(Vector3<f64>, &'a [Option<PhotoView>])>,
+    road_views: Option<&'a [Option<PhotoView>]>,
+    step_seconds: &[f64],
+) -> Option<(Vector3<f64>, &'a [Option<PhotoView>])> {
+    let short_steps = step_seconds.iter().all(|&s| s < MIN_TURN_STEP_S);
+    match (turn, road_views) {
+        (Some((up, _)), Some(road_views)) if short_steps => Some((up, road_views)),
+        _ => turn,
     }
 }
 
@@ -1492,6 +1515,25 @@ mod tests {
         for (a, b) in turned_groups(&groups, 1, &up, 0.0, &[]).iter().zip(&groups) {
             assert!((a.position - b.position).norm() < 1e-12);
         }
+    }
+
+    #[test]
+    fn a_window_of_short_steps_turns_through_the_road_and_others_through_the_model() {
+        let model_views: Vec<Option<PhotoView>> = vec![None; 3];
+        let road_views: Vec<Option<PhotoView>> = vec![None; 5];
+        let up = Vector3::z();
+        let turn = Some((up, model_views.as_slice()));
+        let chosen = |road: Option<&[Option<PhotoView>]>, steps: &[f64]| {
+            window_turn_views(turn, road, steps).map(|(_, views)| views.len())
+        };
+        // 10 Hz steps with the road: the road's views (5).
+        assert_eq!(chosen(Some(&road_views), &[0.1, 0.1, 0.1]), Some(5));
+        // 2 Hz steps, or one step long enough for its own turn: the model's (3).
+        assert_eq!(chosen(Some(&road_views), &[0.5, 0.5]), Some(3));
+        assert_eq!(chosen(Some(&road_views), &[0.1, MIN_TURN_STEP_S]), Some(3));
+        // No road: the model's; no turn asked for: none.
+        assert_eq!(chosen(None, &[0.1, 0.1]), Some(3));
+        assert!(window_turn_views(None, Some(&road_views), &[0.1]).is_none());
     }
 
     #[test]
