@@ -1265,6 +1265,17 @@ impl EvalReport {
     }
 }
 
+/// A table's name column: wide enough for the longest name, so the columns
+/// line up.
+fn name_width(names: &[String]) -> usize {
+    names
+        .iter()
+        .map(|n| n.chars().count())
+        .max()
+        .unwrap_or(0)
+        .max(48)
+}
+
 fn cell(value: Option<f64>, width: usize, decimals: usize) -> String {
     match value {
         Some(v) => format!("{v:>width$.decimals$}"),
@@ -1308,13 +1319,7 @@ impl fmt::Display for EvalReport {
                 }
             })
             .collect();
-        // Wide enough for the longest name, so the columns line up.
-        let width = names
-            .iter()
-            .map(|n| n.chars().count())
-            .max()
-            .unwrap_or(0)
-            .max(48);
+        let width = name_width(&names);
         writeln!(
             f,
             "{:<width$} {:>6} {:>6} {:>6} {:>6} {:>6} {:>7} {:>5} {:>7} {:>6} {:>6} {:>7}",
@@ -1387,12 +1392,7 @@ impl fmt::Display for EvalReport {
             .iter()
             .map(|row| format!("{} ({})", row.method.trim(), row.metadata))
             .collect();
-        let width = names
-            .iter()
-            .map(|n| n.chars().count())
-            .max()
-            .unwrap_or(0)
-            .max(48);
+        let width = name_width(&names);
         writeln!(
             f,
             "{:<width$} {:>5} {:>7} {:>7} {:>6} {:>6} {:>7} {:>10} {:>6}",
