@@ -576,7 +576,7 @@ fn with_ramps_capped(
     let lengths: Vec<f64> = (0..n)
         .map(|k| match k {
             0 => 0.0,
-            _ => (groups[k].position - groups[k - 1].position).norm() * stretch,
+            _ => step_length(groups, k, stretch),
         })
         .collect();
     let mut capped = lengths.clone();
@@ -614,6 +614,12 @@ fn with_ramps_capped(
     with_step_factors(groups, anchor, &factors)
 }
 
+/// The length of the step from timestep k - 1 to k (k >= 1), as posed with
+/// the trajectory stretched by `stretch`.
+fn step_length(groups: &[RigTimestep], k: usize, stretch: f64) -> f64 {
+    (groups[k].position - groups[k - 1].position).norm() * stretch
+}
+
 /// The speed slack (m/s) of [`with_speed_continued`] beyond what
 /// [`RAMP_ACCEL`] reaches: the window before's own speed is an estimate.
 pub const SPEED_SLACK: f64 = 1.0;
@@ -634,7 +640,7 @@ fn step_speeds(groups: &[RigTimestep], still: &[bool], stretch: f64) -> Vec<Opti
             (duration > 0.0).then(|| {
                 (
                     0.5 * (groups[k].time + groups[k - 1].time),
-                    (groups[k].position - groups[k - 1].position).norm() * stretch / duration,
+                    step_length(groups, k, stretch) / duration,
                 )
             })
         })
