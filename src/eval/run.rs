@@ -493,8 +493,6 @@ struct EvalSink<'a> {
     scores: RunScores,
     /// The run's frames as `process` writes them (stitched), with their truth.
     written: Vec<TrajectoryFrame>,
-    /// Whether the run is metric (its first window's, as the stitcher's world).
-    metric: Option<bool>,
     /// With `references`: the straight-ahead guess over the whole log, from
     /// the first window's first frame (its time and base pose), for every
     /// frame of every window.
@@ -530,7 +528,6 @@ impl EvalSink<'_> {
                     .map_or_else(missing_pose, |d| d.ref_from_cam),
             );
         }
-        self.metric.get_or_insert(output.cameras.metric);
         for placed in output.placed {
             if let Some(truth) = truth.world_from_cam(placed.camera, placed.timestamp_ns) {
                 self.written.push(TrajectoryFrame {
@@ -1010,7 +1007,6 @@ fn evaluate_loaded(
                 points: role.pose && scores_points(label),
                 confidence_threshold: options.confidence_threshold,
                 written: Vec::new(),
-                metric: None,
                 ahead_over_log: BTreeMap::new(),
                 ahead_start: None,
             };
@@ -1090,7 +1086,7 @@ fn evaluate_loaded(
                             None
                         }
                     };
-                let written = whole_log(&sink.written, sink.metric.unwrap_or(false), "");
+                let written = whole_log(&sink.written, report.metric, "");
                 scores.trajectory.extend(written);
                 if first_pose_run {
                     let ahead: Vec<TrajectoryFrame> = sink.ahead_over_log.into_values().collect();
