@@ -123,7 +123,7 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
         let m = row.metrics.unwrap_or_else(|| panic!("{row:?}"));
         assert_eq!((row.logs, row.metric_logs), (1, 1), "{row:?}");
         assert!(m.ate_m < 0.01 && m.ate_metric_m.unwrap() < 0.01, "{row:?}");
-        assert!((m.length_ratio - 1.0).abs() < 1e-3, "{row:?}");
+        assert!((m.length_ratio.unwrap() - 1.0).abs() < 1e-3, "{row:?}");
         assert!(m.rotation_median_deg < 0.2, "{row:?}");
         assert!(m.path_m > 20.0, "3 s at 10 m/s: {row:?}");
     }
@@ -134,7 +134,7 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
         .and_then(|r| r.metrics)
         .unwrap();
     assert!(
-        (ahead.length_ratio - speed / cruise).abs() < 0.05,
+        (ahead.length_ratio.unwrap() - speed / cruise).abs() < 0.05,
         "{ahead:?}"
     );
     assert!(ahead.ate_metric_m.unwrap() > 1.0, "{ahead:?}");

@@ -1411,7 +1411,7 @@ impl fmt::Display for EvalReport {
                 cell(m.map(|m| m.path_m), 7, 1),
                 cell(m.map(|m| m.ate_m), 7, 2),
                 cell(m.and_then(|m| m.ate_percent), 6, 1),
-                cell(m.map(|m| m.length_ratio), 6, 2),
+                cell(m.and_then(|m| m.length_ratio), 6, 2),
                 cell(m.map(|m| m.rotation_median_deg), 7, 1),
                 cell(m.and_then(|m| m.ate_metric_m), 10, 2),
                 m.map_or(0, |m| m.frames)

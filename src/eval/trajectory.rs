@@ -8,8 +8,9 @@
 //!   true ones after the similarity that best aligns them (Umeyama), and,
 //!   for a metric run, after the best rigid alignment alone: the metres a
 //!   user gets without rescaling anything.
-//! - Length ratio: written over true length, the inverse of that
-//!   similarity's scale (1 is right).
+//! - Length ratio, for a metric run: written over true length, the inverse
+//!   of that similarity's scale (1 is right). A run up to scale has units of
+//!   its own, so its ratio says nothing (a mono log's is about 0.02).
 //! - Rotation: median angle between each written camera orientation and the
 //!   true one, after the one rotation that best aligns the orientations
 //!   (their chordal mean offset): how far they drift over the log, apart
@@ -44,8 +45,9 @@ pub struct TrajectoryMetrics {
     pub ate_m: f64,
     /// `ate_m` as percent of `path_m`; None for a log that does not move.
     pub ate_percent: Option<f64>,
-    /// Written over true length (the inverse of the similarity's scale).
-    pub length_ratio: f64,
+    /// A metric run's written over true length (the inverse of the
+    /// similarity's scale); None for a run up to scale.
+    pub length_ratio: Option<f64>,
     /// Median rotation error after the rotation that best aligns the
     /// orientations.
     pub rotation_median_deg: f64,
@@ -118,7 +120,7 @@ pub fn trajectory_metrics(
         path_m,
         ate_m,
         ate_percent: (path_m >= MIN_PATH_M).then(|| 100.0 * ate_m / path_m),
-        length_ratio: 1.0 / truth_from_written.scale,
+        length_ratio: metric.then(|| 1.0 / truth_from_written.scale),
         rotation_median_deg,
         ate_metric_m,
     })
@@ -144,8 +146,9 @@ fn path_length(frames: &[TrajectoryFrame]) -> f64 {
         .fold(0.0, f64::max)
 }
 
-/// The mean of each figure over logs (`ate_metric_m` over the metric ones,
-/// `ate_percent` over those that moved); None without logs.
+/// The mean of each figure over logs (`length_ratio` and `ate_metric_m`
+/// over the metric ones, `ate_percent` over those that moved); None without
+/// logs.
 pub fn mean_trajectory(logs: &[TrajectoryMetrics]) -> Option<TrajectoryMetrics> {
     if logs.is_empty() {
         return None;
@@ -161,7 +164,7 @@ pub fn mean_trajectory(logs: &[TrajectoryMetrics]) -> Option<TrajectoryMetrics> 
         path_m: all(|m| m.path_m),
         ate_m: all(|m| m.ate_m),
         ate_percent: mean(logs.iter().filter_map(|m| m.ate_percent).collect()),
-        length_ratio: all(|m| m.length_ratio),
+        length_ratio: mean(logs.iter().filter_map(|m| m.length_ratio).collect()),
         rotation_median_deg: all(|m| m.rotation_median_deg),
         ate_metric_m: mean(logs.iter().filter_map(|m| m.ate_metric_m).collect()),
     })
@@ -223,7 +226,10 @@ mod tests {
         assert_eq!(metrics.frames, 80);
         assert!(metrics.ate_m < 1e-9, "{metrics:?}");
         assert!(metrics.ate_metric_m.unwrap() < 1e-9, "{metrics:?}");
-        assert!((metrics.length_ratio - 1.0).abs() < 1e-9, "{metrics:?}");
+        assert!(
+            (metrics.length_ratio.unwrap() - 1.0).abs() < 1e-9,
+            "{metrics:?}"
+        );
         assert!(metrics.rotation_median_deg < 1e-6, "{metrics:?}");
         // 8 m/s plus the sideways 0.8 t: a bit over 32 m in 3.9 s.
         assert!(
@@ -242,13 +248,22 @@ mod tests {
             )
         };
         let metrics = trajectory_metrics(&written_as(&truth, stretched), true).unwrap();
-        assert!((metrics.length_ratio - 1.25).abs() < 1e-9, "{metrics:?}");
+        assert!(
+            (metrics.length_ratio.unwrap() - 1.25).abs() < 1e-9,
+            "{metrics:?}"
+        );
         assert!(metrics.ate_m < 1e-9, "{metrics:?}");
         // Over 32 m a quarter too long is metres off however it is laid.
         let metric = metrics.ate_metric_m.unwrap();
         assert!(metric > 1.0, "{metrics:?}");
+        // A run up to scale has units of its own: no length, and no metric ATE.
         let up_to_scale = trajectory_metrics(&written_as(&truth, stretched), false).unwrap();
         assert_eq!(up_to_scale.ate_metric_m, None);
+        assert_eq!(up_to_scale.length_ratio, None);
+        assert!(up_to_scale.ate_m < 1e-9, "{up_to_scale:?}");
+        // The mean length is the metric logs' alone.
+        let mean = mean_trajectory(&[metrics, up_to_scale]).unwrap();
+        assert_eq!(mean.length_ratio, metrics.length_ratio);
     }
 
     #[test]
