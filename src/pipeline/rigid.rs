@@ -43,7 +43,10 @@ use super::photometric::{
 /// barely turn between timesteps, on a curve too (docs/design-notes.md,
 /// "The rig's turn from the images"). After the length, each step between
 /// timesteps gets its own turn the same way (`photometric::best_step_turns`:
-/// a lane change turns one way and back).
+/// a lane change turns one way and back). With the road's depth, which
+/// comes with the vehicle's base frame, each step then points along the
+/// base's forward axis at its middle heading, keeping its length (a car
+/// moves along its heading).
 ///
 /// With `standstills`, steps between timesteps whose cameras see their
 /// images again are placed at length 0 first, whatever sets the length
@@ -106,6 +109,14 @@ pub fn fuse_rig_timesteps(
     // Only the road's depth is metric enough to set each step: the model's own
     // makes them worse (docs/design-notes.md, "Step lengths from the road").
     let search_steps = matches!(photometric, Some(PhotoDepth::Ground(_)));
+    // The base's forward axis in the rig's frame (the reference camera's), where
+    // the road gives the base: a car moves along its heading.
+    let forward_in_rig = match photometric {
+        Some(PhotoDepth::Ground(road_from_ref)) => {
+            Some(road_from_ref.rotation.inverse() * Vector3::x())
+        }
+        _ => None,
+    };
     Placement {
         depth_scale,
         ..place_from_rig(
@@ -117,6 +128,7 @@ pub fn fuse_rig_timesteps(
             search_steps,
             turn_up.zip(turn_views.as_deref().or(views.as_deref())),
             previous_speed,
+            forward_in_rig,
         )
     }
 }
@@ -264,6 +276,7 @@ fn place_from_rig(
     search_steps: bool,
     turn: Option<(Vector3<f64>, &[Option<PhotoView>])>,
     previous_speed: Option<RigSpeed>,
+    forward_in_rig: Option<Vector3<f64>>,
 ) -> Placement {
     // Per timestep: (frame index, rig_from_cam) of the frames that take part.
     let mut timesteps: BTreeMap<usize, Vec<(usize, Isometry3<f64>)>> = BTreeMap::new();
@@ -477,6 +490,12 @@ fn place_from_rig(
             .filter(|&&d| d >= MIN_TURN_STEP_S)
             .count();
         turn_steps_set = set;
+    }
+    // A car moves along its heading, so each step between timesteps is turned
+    // to the base's forward axis at its middle heading, now that the headings
+    // are the images' (docs/design-notes.md, "Steps along the heading").
+    if let Some(forward) = forward_in_rig {
+        groups = with_steps_along(&groups, anchor_group, &forward);
     }
     // Then the steps' lengths once more where headings were set: lengths
     // searched along the window's one rate took up some of its heading
@@ -928,6 +947,35 @@ fn with_step_factors(groups: &[RigTimestep], anchor: usize, factors: &[f64]) -> 
     scaled
 }
 
+/// `groups` with each step between timesteps pointing along `forward` (a
+/// direction in the rig's frame) turned to the step's middle heading, the
+/// slerp halfway between its timesteps' rotations; each keeps its length,
+/// and its sign along that direction (a car reversing). The anchor stays,
+/// and each timestep's velocity is taken again from the new positions.
+fn with_steps_along(
+    groups: &[RigTimestep],
+    anchor: usize,
+    forward: &Vector3<f64>,
+) -> Vec<RigTimestep> {
+    let mut along = groups.to_vec();
+    rebuild_steps(groups, &mut along, anchor, |j, k, step| {
+        let direction = groups[j].rotation.slerp(&groups[k].rotation, 0.5) * forward.normalize();
+        let sign = if step.dot(&direction) < 0.0 {
+            -1.0
+        } else {
+            1.0
+        };
+        direction * (sign * step.norm())
+    });
+    let velocities: Vec<Vector3<f64>> = (0..along.len())
+        .map(|k| rig_velocity(&along, k).0)
+        .collect();
+    for (group, velocity) in along.iter_mut().zip(velocities) {
+        group.velocity = velocity;
+    }
+    along
+}
+
 /// What `fuse_rig_timesteps` did to a window.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct Placement {
@@ -1252,7 +1300,18 @@ mod tests {
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None, None).frames,
+            place_from_rig(
+                &mut frames,
+                &mounting,
+                1.0,
+                None,
+                None,
+                false,
+                None,
+                None,
+                None
+            )
+            .frames,
             8
         );
         assert_eq!(frames[8].ref_from_cam, loner);
@@ -1294,7 +1353,18 @@ mod tests {
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 2.0, None, None, false, None, None).frames,
+            place_from_rig(
+                &mut frames,
+                &mounting,
+                2.0,
+                None,
+                None,
+                false,
+                None,
+                None,
+                None
+            )
+            .frames,
             6
         );
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
@@ -1339,7 +1409,18 @@ mod tests {
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None, None).frames,
+            place_from_rig(
+                &mut frames,
+                &mounting,
+                1.0,
+                None,
+                None,
+                false,
+                None,
+                None,
+                None
+            )
+            .frames,
             12
         );
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
@@ -1524,6 +1605,38 @@ mod tests {
     }
 
     #[test]
+    fn each_step_is_turned_along_the_heading_and_keeps_its_length() {
+        // Headings 0, 0.1, 0.2, 0.3 rad; the model's steps are 5 m at 10 degrees
+        // off the heading, the last one backwards. The anchor is timestep 1.
+        let heading = |k: usize| 0.1 * k as f64;
+        let about_up = |angle: f64| UnitQuaternion::from_scaled_axis(Vector3::z() * angle);
+        let mut groups = straight_at_10_m_s();
+        let off = 10f64.to_radians();
+        for k in 1..groups.len() {
+            let sign = if k == 3 { -1.0 } else { 1.0 };
+            let step = about_up(heading(k) + off) * Vector3::new(5.0 * sign, 0.0, 0.0);
+            groups[k].position = groups[k - 1].position + step;
+        }
+        for (k, group) in groups.iter_mut().enumerate() {
+            group.rotation = about_up(heading(k));
+        }
+        let along = with_steps_along(&groups, 1, &Vector3::new(2.0, 0.0, 0.0));
+        assert!((along[1].position - groups[1].position).norm() < 1e-12);
+        for k in 1..along.len() {
+            let step = along[k].position - along[k - 1].position;
+            let sign = if k == 3 { -1.0 } else { 1.0 };
+            let expected =
+                about_up(0.5 * (heading(k - 1) + heading(k))) * Vector3::new(5.0 * sign, 0.0, 0.0);
+            assert!((step - expected).norm() < 1e-9, "step {k}: {step:?}");
+        }
+        // The velocities are the new positions'.
+        for (k, group) in along.iter().enumerate() {
+            assert!((group.velocity - rig_velocity(&along, k).0).norm() < 1e-12);
+        }
+        assert!(along[0].velocity.y.abs() < along[0].velocity.norm() * 0.1);
+    }
+
+    #[test]
     fn a_window_of_short_steps_turns_through_the_road_and_others_through_the_model() {
         let model_views: Vec<Option<PhotoView>> = vec![None; 3];
         let road_views: Vec<Option<PhotoView>> = vec![None; 5];
@@ -1699,7 +1812,18 @@ mod tests {
             ((1, 0), Isometry3::identity()),
         ]);
         assert_eq!(
-            place_from_rig(&mut frames, &mounting, 1.0, None, None, false, None, None).frames,
+            place_from_rig(
+                &mut frames,
+                &mounting,
+                1.0,
+                None,
+                None,
+                false,
+                None,
+                None,
+                None
+            )
+            .frames,
             0
         );
         assert_eq!(frames[0].ref_from_cam, own);
