@@ -122,6 +122,15 @@ fn ground_truth_double_scores_100_and_references_score_lower() {
     for row in report.trajectory.iter().filter(|r| r.metadata != "-") {
         let m = row.metrics.unwrap_or_else(|| panic!("{row:?}"));
         assert_eq!((row.logs, row.metric_logs), (1, 1), "{row:?}");
+        assert_eq!(row.per_log.len(), 1, "{row:?}");
+        assert_eq!(
+            row.per_log[0].metrics, m,
+            "one log: its figures are the row's"
+        );
+        assert!(
+            row.per_log[0].log.ends_with("-5cam-lane-change.mcap"),
+            "{row:?}"
+        );
         assert!(m.ate_m < 0.01 && m.ate_metric_m.unwrap() < 0.01, "{row:?}");
         assert!((m.length_ratio.unwrap() - 1.0).abs() < 1e-3, "{row:?}");
         assert!(m.rotation_median_deg < 0.2, "{row:?}");

@@ -320,6 +320,16 @@ pub struct TrajectoryRow {
     pub logs: usize,
     /// Logs whose run was metric (their `ate_metric_m` is in the mean).
     pub metric_logs: usize,
+    /// Each scored log's own figures: which drive of a set is off.
+    pub per_log: Vec<LogTrajectory>,
+}
+
+/// One log's whole-log trajectory figures.
+#[derive(Debug, Clone, Serialize)]
+pub struct LogTrajectory {
+    /// The log's path, as given.
+    pub log: String,
+    pub metrics: TrajectoryMetrics,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -484,7 +494,7 @@ struct RunScores {
     model_s: Vec<f64>,
     /// Per log: the whole stitched trajectory (the velocity reference's in
     /// the references' scores).
-    trajectory: Vec<TrajectoryMetrics>,
+    trajectory: Vec<LogTrajectory>,
     notes: Vec<String>,
 }
 
@@ -1078,7 +1088,10 @@ fn evaluate_loaded(
                     |frames: &[TrajectoryFrame], metric, what: &str| match trajectory_metrics(
                         frames, metric,
                     ) {
-                        Ok(m) => Some(m),
+                        Ok(metrics) => Some(LogTrajectory {
+                            log: path.display().to_string(),
+                            metrics,
+                        }),
                         Err(e) => {
                             scores
                                 .notes
@@ -1142,14 +1155,17 @@ fn evaluate_loaded(
     let mut points = Vec::new();
     let mut trajectory = Vec::new();
     let mut time = Vec::new();
-    let trajectory_row =
-        |method: String, metadata: &str, logs: &[TrajectoryMetrics]| TrajectoryRow {
+    let trajectory_row = |method: String, metadata: &str, per_log: &[LogTrajectory]| {
+        let logs: Vec<TrajectoryMetrics> = per_log.iter().map(|l| l.metrics).collect();
+        TrajectoryRow {
             method,
             metadata: metadata.to_string(),
-            metrics: mean_trajectory(logs),
+            metrics: mean_trajectory(&logs),
             logs: logs.len(),
             metric_logs: logs.iter().filter(|m| m.ate_metric_m.is_some()).count(),
-        };
+            per_log: per_log.to_vec(),
+        }
+    };
     for Setting { label, method, .. } in settings() {
         let Some((scores, logs, total_s, windows)) = by_setting.get(label) else {
             continue;
@@ -1272,6 +1288,28 @@ fn name_width(names: &[String]) -> usize {
         .max(48)
 }
 
+/// One line of the trajectory table, under the header `EvalReport`'s
+/// display writes.
+fn trajectory_line(
+    f: &mut fmt::Formatter<'_>,
+    name: &str,
+    width: usize,
+    logs: usize,
+    m: Option<&TrajectoryMetrics>,
+) -> fmt::Result {
+    writeln!(
+        f,
+        "{name:<width$} {logs:>5} {} {} {} {} {} {} {:>6}",
+        cell(m.map(|m| m.path_m), 7, 1),
+        cell(m.map(|m| m.ate_m), 7, 2),
+        cell(m.and_then(|m| m.ate_percent), 6, 1),
+        cell(m.and_then(|m| m.length_ratio), 6, 2),
+        cell(m.map(|m| m.rotation_median_deg), 7, 1),
+        cell(m.and_then(|m| m.ate_metric_m), 10, 2),
+        m.map_or(0, |m| m.frames)
+    )
+}
+
 fn cell(value: Option<f64>, width: usize, decimals: usize) -> String {
     match value {
         Some(v) => format!("{v:>width$.decimals$}"),
@@ -1381,14 +1419,31 @@ impl fmt::Display for EvalReport {
         )?;
         writeln!(
             f,
-            "ATE: RMS centre error (m) after the best similarity, % of the path; length: written over true; rot.med: deg, orientations after their best common turn; metric ATE: after the best rigid motion alone (metric runs)"
+            "ATE: RMS centre error (m) after the best similarity, % of the path; length: written over true (metric runs); rot.med: deg, orientations after their best common turn; metric ATE: after the best rigid motion alone (metric runs)"
         )?;
         let names: Vec<String> = self
             .trajectory
             .iter()
             .map(|row| format!("{} ({})", row.method.trim(), row.metadata))
             .collect();
-        let width = name_width(&names);
+        // Which drive of a set is off: each log's Calib row, what `process`
+        // writes for a calibrated log.
+        let calib = self
+            .trajectory
+            .iter()
+            .find(|row| row.metadata == "all" && row.per_log.len() > 1);
+        let log_names: Vec<String> = calib.map_or_else(Vec::new, |row| {
+            row.per_log
+                .iter()
+                .map(|l| {
+                    let name = Path::new(&l.log)
+                        .file_name()
+                        .map_or_else(|| l.log.clone(), |n| n.to_string_lossy().into_owned());
+                    format!("  {name}")
+                })
+                .collect()
+        });
+        let width = name_width(&[names.as_slice(), log_names.as_slice()].concat());
         writeln!(
             f,
             "{:<width$} {:>5} {:>7} {:>7} {:>6} {:>6} {:>7} {:>10} {:>6}",
@@ -1403,19 +1458,13 @@ impl fmt::Display for EvalReport {
             "frames"
         )?;
         for (row, name) in self.trajectory.iter().zip(&names) {
-            let m = row.metrics.as_ref();
-            writeln!(
-                f,
-                "{name:<width$} {:>5} {} {} {} {} {} {} {:>6}",
-                row.logs,
-                cell(m.map(|m| m.path_m), 7, 1),
-                cell(m.map(|m| m.ate_m), 7, 2),
-                cell(m.and_then(|m| m.ate_percent), 6, 1),
-                cell(m.and_then(|m| m.length_ratio), 6, 2),
-                cell(m.map(|m| m.rotation_median_deg), 7, 1),
-                cell(m.and_then(|m| m.ate_metric_m), 10, 2),
-                m.map_or(0, |m| m.frames)
-            )?;
+            trajectory_line(f, name, width, row.logs, row.metrics.as_ref())?;
+        }
+        if let Some(calib) = calib {
+            writeln!(f, "per log, {} (all):", calib.method.trim())?;
+            for (log, name) in calib.per_log.iter().zip(&log_names) {
+                trajectory_line(f, name, width, 1, Some(&log.metrics))?;
+            }
         }
         writeln!(f)?;
         writeln!(
@@ -1523,6 +1572,86 @@ pub fn run_cli(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_set_of_logs_lists_each_logs_calib_trajectory() {
+        let metrics = |ate_m: f64| TrajectoryMetrics {
+            frames: 60,
+            path_m: 25.0,
+            ate_m,
+            ate_percent: Some(4.0 * ate_m),
+            length_ratio: Some(1.0 + ate_m),
+            rotation_median_deg: 0.5,
+            ate_metric_m: Some(2.0 * ate_m),
+        };
+        let per_log = vec![
+            LogTrajectory {
+                log: "val/val-2003-5cam-stop-and-go.mcap".into(),
+                metrics: metrics(0.25),
+            },
+            LogTrajectory {
+                log: "val/val-2011-7cam-straight.mcap".into(),
+                metrics: metrics(0.75),
+            },
+        ];
+        let row = TrajectoryRow {
+            method: "Rig3R Calib".into(),
+            metadata: "all".into(),
+            metrics: mean_trajectory(&[per_log[0].metrics, per_log[1].metrics]),
+            logs: 2,
+            metric_logs: 2,
+            per_log,
+        };
+        let mut report = EvalReport {
+            predictor: "test".into(),
+            logs: Vec::new(),
+            pose: Vec::new(),
+            points: Vec::new(),
+            trajectory: vec![row],
+            discovery: Vec::new(),
+            discovery_config: DiscoveryConfig::default(),
+            time: Vec::new(),
+            notes: Vec::new(),
+            total_s: 0.0,
+            point_confidence_threshold: 1.0,
+            ego_length: EgoLength::Ground,
+            pose_refinement: PoseRefinement::Images,
+            reference_speed_mps: 7.8,
+        };
+        let text = report.to_string();
+        let lines: Vec<&str> = text.lines().collect();
+        let at = |needle: &str| {
+            lines
+                .iter()
+                .position(|l| l.contains(needle))
+                .unwrap_or_else(|| panic!("no {needle:?} in\n{text}"))
+        };
+        // The mean row, then each log under it with its own figures.
+        let (mean, header, first, second) = (
+            at("Rig3R Calib (all)"),
+            at("per log, Rig3R Calib (all):"),
+            at("val-2003-5cam-stop-and-go.mcap"),
+            at("val-2011-7cam-straight.mcap"),
+        );
+        assert!(mean < header && header < first && first < second, "{text}");
+        // Length and metric ATE: the mean 1.50 and 1.00, the logs 1.25 and 0.50, 1.75 and 1.50.
+        assert!(
+            lines[mean].contains(" 1.50 ") && lines[mean].ends_with(" 1.00    120"),
+            "{text}"
+        );
+        assert!(
+            lines[first].contains(" 1.25 ") && lines[first].ends_with(" 0.50     60"),
+            "{text}"
+        );
+        assert!(
+            lines[second].contains(" 1.75 ") && lines[second].ends_with(" 1.50     60"),
+            "{text}"
+        );
+        assert!(!text.contains("val/val-"), "file names, not paths: {text}");
+        // One log: its figures are the row's, no list.
+        report.trajectory[0].per_log.truncate(1);
+        assert!(!report.to_string().contains("per log"));
+    }
 
     #[test]
     fn held_out_set_has_distinct_seeds_below_training_and_three_logs_per_discovery_rig() {

@@ -938,13 +938,18 @@ fn with_step_factors(groups: &[RigTimestep], anchor: usize, factors: &[f64]) -> 
     let factor = |k: usize| factors.get(k).copied().unwrap_or(1.0);
     let mut scaled = groups.to_vec();
     rebuild_steps(groups, &mut scaled, anchor, |_, k, step| step * factor(k));
-    let velocities: Vec<Vector3<f64>> = (0..scaled.len())
-        .map(|k| rig_velocity(&scaled, k).0)
+    retake_velocities(&mut scaled);
+    scaled
+}
+
+/// Each timestep's velocity taken again from the groups' positions.
+fn retake_velocities(groups: &mut [RigTimestep]) {
+    let velocities: Vec<Vector3<f64>> = (0..groups.len())
+        .map(|k| rig_velocity(groups, k).0)
         .collect();
-    for (group, velocity) in scaled.iter_mut().zip(velocities) {
+    for (group, velocity) in groups.iter_mut().zip(velocities) {
         group.velocity = velocity;
     }
-    scaled
 }
 
 /// `groups` with each step between timesteps pointing along `forward` (a
@@ -967,12 +972,7 @@ fn with_steps_along(
         };
         direction * (sign * step.norm())
     });
-    let velocities: Vec<Vector3<f64>> = (0..along.len())
-        .map(|k| rig_velocity(&along, k).0)
-        .collect();
-    for (group, velocity) in along.iter_mut().zip(velocities) {
-        group.velocity = velocity;
-    }
+    retake_velocities(&mut along);
     along
 }
 
