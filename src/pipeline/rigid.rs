@@ -507,19 +507,18 @@ fn place_from_rig(
         steps_set = steps_set.max(set);
     }
     // A car's speed changes at most so fast: the road's steps are held to what
-    // it can reach from the window before (docs/design-notes.md, "Speed
-    // carried between windows").
+    // it can reach from the window before, or in a log's first window from
+    // the window's own median (docs/design-notes.md, "Speed carried between
+    // windows").
     let (speed, steps_held) = match road_views {
         Some(_) => {
             let held;
-            (groups, held) = with_speed_continued(
-                &groups,
-                anchor_group,
-                &still,
-                stretch,
-                first_ns,
-                previous_speed,
-            );
+            // Where no window before set a speed (a log's first), the
+            // window's own median says which of its steps are possible.
+            let reference =
+                previous_speed.or_else(|| own_speed(&groups, &still, stretch, first_ns));
+            (groups, held) =
+                with_speed_continued(&groups, anchor_group, &still, stretch, first_ns, reference);
             (median_speed(&groups, &still, stretch, first_ns), held)
         }
         None => (None, 0),
@@ -710,6 +709,27 @@ fn with_speed_continued(
         return (groups.to_vec(), 0);
     }
     (with_step_factors(groups, anchor, &factors), held)
+}
+
+/// Moving steps a window needs for its own median speed to say which of
+/// them are possible: of two, the median is their mean.
+const OWN_SPEED_MIN_STEPS: usize = 3;
+
+/// The window's own [`median_speed`], the reference of
+/// [`with_speed_continued`] where no window came before; None with fewer
+/// than [`OWN_SPEED_MIN_STEPS`] moving steps. A window's road search can set
+/// one step a few times too long, and the first window has nothing else to
+/// hold it to (held-out log 113: its first step 3.5 times the others).
+fn own_speed(
+    groups: &[RigTimestep],
+    still: &[bool],
+    stretch: f64,
+    first_ns: u64,
+) -> Option<RigSpeed> {
+    let moving = step_speeds(groups, still, stretch).iter().flatten().count();
+    (moving >= OWN_SPEED_MIN_STEPS)
+        .then(|| median_speed(groups, still, stretch, first_ns))
+        .flatten()
 }
 
 /// The median speed over a window's steps (standing ones at 0) at the
@@ -1439,6 +1459,33 @@ mod tests {
                 omega: Vector3::zeros(),
             })
             .collect()
+    }
+
+    #[test]
+    fn a_first_window_holds_a_step_far_off_to_its_own_median_speed() {
+        // 10 m/s throughout, but the road wrote the first step 3.5 times too long.
+        let mut groups = straight_at_10_m_s();
+        for group in &mut groups[1..] {
+            group.position.x += 12.5;
+        }
+        let first_ns = 5_000_000_000;
+        let own = own_speed(&groups, &[], 1.0, first_ns).expect("three moving steps");
+        assert!((own.metres_per_s - 10.0).abs() < 1e-9, "{own:?}");
+        // The window's middle, 0.75 s in.
+        assert_eq!(own.timestamp_ns, first_ns + 750_000_000);
+        let (held, count) = with_speed_continued(&groups, 0, &[], 1.0, first_ns, Some(own));
+        assert_eq!(count, 1);
+        // Step 1's middle is 0.5 s from the window's: at most 10 + 5 * 0.5 + 1 m/s.
+        let first_step = (held[1].position - held[0].position).norm();
+        assert!((first_step - 0.5 * 13.5).abs() < 1e-9, "{first_step}");
+        for k in 2..held.len() {
+            let step = (held[k].position - held[k - 1].position).norm();
+            assert!((step - 5.0).abs() < 1e-9, "step {k}: {step}");
+        }
+        // Of two steps the median is their mean: no reference.
+        assert!(own_speed(&groups[..3], &[], 1.0, first_ns).is_none());
+        // A standing step does not count as moving.
+        assert!(own_speed(&groups, &[false, false, true, false], 1.0, first_ns).is_none());
     }
 
     #[test]
