@@ -1319,21 +1319,7 @@ mod tests {
         // A camera without mounting keeps its own estimate.
         let loner = pose(9.0, 9.0, 9.0, 0.0, 0.0, 0.0);
         frames.push(frame(0, 7, loner));
-        assert_eq!(
-            place_from_rig(
-                &mut frames,
-                &mounting,
-                1.0,
-                None,
-                None,
-                false,
-                None,
-                None,
-                None
-            )
-            .frames,
-            8
-        );
+        assert_eq!(placed_without_images(&mut frames, &mounting, 1.0), 8);
         assert_eq!(frames[8].ref_from_cam, loner);
         for f in &frames[..8] {
             let expected = ref_from_rig[f.timestep] * rig_from_cam[f.camera];
@@ -1372,21 +1358,7 @@ mod tests {
             }
         }
         let before: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(
-            place_from_rig(
-                &mut frames,
-                &mounting,
-                2.0,
-                None,
-                None,
-                false,
-                None,
-                None,
-                None
-            )
-            .frames,
-            6
-        );
+        assert_eq!(placed_without_images(&mut frames, &mounting, 2.0), 6);
         let distance = |a: &Isometry3<f64>, b: &Isometry3<f64>| {
             (a.translation.vector - b.translation.vector).norm()
         };
@@ -1428,25 +1400,23 @@ mod tests {
             }
         }
         let truth: Vec<Isometry3<f64>> = frames.iter().map(|f| f.ref_from_cam).collect();
-        assert_eq!(
-            place_from_rig(
-                &mut frames,
-                &mounting,
-                1.0,
-                None,
-                None,
-                false,
-                None,
-                None,
-                None
-            )
-            .frames,
-            12
-        );
+        assert_eq!(placed_without_images(&mut frames, &mounting, 1.0), 12);
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
     }
 
     /// Four timesteps 0.5 s apart driving along +x at 10 m/s without turning.
+    /// `place_from_rig` with no images, road or speed: how many frames it placed.
+    fn placed_without_images(
+        frames: &mut [DecodedFrame],
+        mounting: &BTreeMap<(usize, usize), Isometry3<f64>>,
+        ego_gain: f64,
+    ) -> usize {
+        place_from_rig(
+            frames, mounting, ego_gain, None, None, false, None, None, None,
+        )
+        .frames
+    }
+
     fn straight_at_10_m_s() -> Vec<RigTimestep> {
         (0..4)
             .map(|k| RigTimestep {
@@ -1858,21 +1828,7 @@ mod tests {
             ((0, 0), Isometry3::identity()),
             ((1, 0), Isometry3::identity()),
         ]);
-        assert_eq!(
-            place_from_rig(
-                &mut frames,
-                &mounting,
-                1.0,
-                None,
-                None,
-                false,
-                None,
-                None,
-                None
-            )
-            .frames,
-            0
-        );
+        assert_eq!(placed_without_images(&mut frames, &mounting, 1.0), 0);
         assert_eq!(frames[0].ref_from_cam, own);
     }
 }
