@@ -513,10 +513,10 @@ fn place_from_rig(
     let (speed, steps_held) = match road_views {
         Some(_) => {
             let held;
-            // Where no window before set a speed (a log's first), the
-            // window's own median says which of its steps are possible.
-            let reference =
-                previous_speed.or_else(|| own_speed(&groups, &still, stretch, first_ns));
+            // Where no window before set a speed lately (a log's first, or
+            // after a gap), the window's own median says which of its steps
+            // are possible.
+            let reference = speed_reference(previous_speed, &groups, &still, stretch, first_ns);
             (groups, held) =
                 with_speed_continued(&groups, anchor_group, &still, stretch, first_ns, reference);
             (median_speed(&groups, &still, stretch, first_ns), held)
@@ -715,6 +715,23 @@ fn with_speed_continued(
 /// them are possible: of two, the median is their mean.
 const OWN_SPEED_MIN_STEPS: usize = 3;
 
+/// The speed [`with_speed_continued`] holds a window to: the window
+/// before's where it is at most [`SPEED_MEMORY_S`] from this window's first
+/// timestep, else the window's [`own_speed`] (a log's first window, or the
+/// first after a gap in the recording).
+fn speed_reference(
+    previous: Option<RigSpeed>,
+    groups: &[RigTimestep],
+    still: &[bool],
+    stretch: f64,
+    first_ns: u64,
+) -> Option<RigSpeed> {
+    let start_ns = first_ns as f64 + groups.first()?.time * 1e9;
+    previous
+        .filter(|p| ((start_ns - p.timestamp_ns as f64) * 1e-9).abs() <= SPEED_MEMORY_S)
+        .or_else(|| own_speed(groups, still, stretch, first_ns))
+}
+
 /// The window's own [`median_speed`], the reference of
 /// [`with_speed_continued`] where no window came before; None with fewer
 /// than [`OWN_SPEED_MIN_STEPS`] moving steps. A window's road search can set
@@ -726,9 +743,10 @@ fn own_speed(
     stretch: f64,
     first_ns: u64,
 ) -> Option<RigSpeed> {
-    let moving = step_speeds(groups, still, stretch).iter().flatten().count();
+    let speeds = step_speeds(groups, still, stretch);
+    let moving = speeds.iter().flatten().count();
     (moving >= OWN_SPEED_MIN_STEPS)
-        .then(|| median_speed(groups, still, stretch, first_ns))
+        .then(|| median_of_steps(&speeds, groups, still, first_ns))
         .flatten()
 }
 
@@ -740,12 +758,27 @@ fn median_speed(
     stretch: f64,
     first_ns: u64,
 ) -> Option<RigSpeed> {
-    let speeds = step_speeds(groups, still, stretch)
-        .into_iter()
+    median_of_steps(
+        &step_speeds(groups, still, stretch),
+        groups,
+        still,
+        first_ns,
+    )
+}
+
+/// [`median_speed`] from the window's [`step_speeds`].
+fn median_of_steps(
+    speeds: &[Option<(f64, f64)>],
+    groups: &[RigTimestep],
+    still: &[bool],
+    first_ns: u64,
+) -> Option<RigSpeed> {
+    let speeds = speeds
+        .iter()
         .enumerate()
         .skip(1)
         .filter_map(|(k, step)| match step {
-            Some((_, speed)) => Some(speed),
+            Some((_, speed)) => Some(*speed),
             None if is_still(still, k) => Some(0.0),
             None => None,
         });
@@ -1456,6 +1489,38 @@ mod tests {
         assert!(own_speed(&groups[..3], &[], 1.0, first_ns).is_none());
         // A standing step does not count as moving.
         assert!(own_speed(&groups, &[false, false, true, false], 1.0, first_ns).is_none());
+    }
+
+    #[test]
+    fn a_window_after_a_gap_is_held_to_its_own_speed_not_the_stale_one() {
+        let groups = straight_at_10_m_s();
+        let first_ns = 20_000_000_000;
+        let at = |timestamp_ns, metres_per_s| RigSpeed {
+            timestamp_ns,
+            metres_per_s,
+        };
+        let own = own_speed(&groups, &[], 1.0, first_ns).expect("three moving steps");
+        // The window before 2 s back still holds it, at its own speed.
+        let recent = at(first_ns - 2_000_000_000, 4.0);
+        assert_eq!(
+            speed_reference(Some(recent), &groups, &[], 1.0, first_ns),
+            Some(recent)
+        );
+        // One 5 s back (a gap in the recording) says nothing: the window's own median.
+        let stale = at(first_ns - 5_000_000_000, 4.0);
+        assert_eq!(
+            speed_reference(Some(stale), &groups, &[], 1.0, first_ns),
+            Some(own)
+        );
+        assert_eq!(
+            speed_reference(None, &groups, &[], 1.0, first_ns),
+            Some(own)
+        );
+        // Too few moving steps of its own: nothing.
+        assert_eq!(
+            speed_reference(Some(stale), &groups[..3], &[], 1.0, first_ns),
+            None
+        );
     }
 
     #[test]
