@@ -150,6 +150,92 @@ fn ground_truth_run(rig: RigPreset, trajectory: TrajectoryKind, seed: u64) {
     }
 }
 
+/// `input` copied to `output` without the messages logged in
+/// [`from_s`, `to_s`) after the first one (static transforms kept): a gap
+/// in the recording.
+fn cut_log(input: &Path, output: &Path, from_s: f64, to_s: f64) {
+    let bytes = std::fs::read(input).unwrap();
+    let messages: Vec<mcap::Message> = mcap::MessageStream::new(&bytes)
+        .unwrap()
+        .map(|m| m.unwrap())
+        .collect();
+    let start_ns = messages.iter().map(|m| m.log_time).min().unwrap();
+    let mut writer = mcap::Writer::new(std::io::BufWriter::new(
+        std::fs::File::create(output).unwrap(),
+    ))
+    .unwrap();
+    for message in &messages {
+        let at_s = (message.log_time - start_ns) as f64 * 1e-9;
+        if (from_s..to_s).contains(&at_s) && message.channel.topic != "/tf_static" {
+            continue;
+        }
+        writer.write(message).unwrap();
+    }
+    writer.finish().unwrap();
+}
+
+#[test]
+fn a_gap_in_the_log_is_not_spanned_and_the_trajectory_carries_across_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let drive = dir.path().join("drive.mcap");
+    let input = dir.path().join("gap.mcap");
+    let output = dir.path().join("out.mcap");
+    // Straight at 10 m/s and 2 Hz, so that the last velocity is the truth
+    // across the gap.
+    let config = SynthConfig {
+        rig: RigPreset::Front3,
+        seed: 5,
+        duration_s: 6.0,
+        fps: 2.0,
+        trajectory: TrajectoryKind::Straight,
+        lidar_hz: 0.0,
+        ..SynthConfig::default()
+    };
+    synthesize(&config, &drive, |_, _| {}).unwrap();
+    cut_log(&drive, &input, 2.2, 4.2);
+    let info = LogReader::open(&input).unwrap().info;
+    let frames: u64 = info.cameras.iter().map(|c| c.frame_count).sum();
+    let mut predictor = GroundTruthPredictor::new(&info, ModelConfig::small()).unwrap();
+    let options = ProcessOptions {
+        ego_length: EgoLength::Gain,
+        ..Default::default()
+    };
+    let report = process(&input, &output, &mut predictor, &options, |_, _| {}).unwrap();
+    assert_eq!(report.frames_posed, frames, "every frame gets a pose");
+    let warnings = report.warnings.join("; ");
+    assert!(warnings.contains("gap of 2.50 s"), "{warnings}");
+    let carried: Vec<_> = report
+        .alignment
+        .iter()
+        .filter_map(|a| a.problem.as_deref())
+        .collect();
+    assert_eq!(carried.len(), 1, "{carried:?}");
+    assert!(carried[0].contains("carried across it"), "{carried:?}");
+
+    // Every frame, after the gap too, where the truth puts it.
+    let reference = reference_camera(&info.cameras);
+    let base_from = |c: usize| info.cameras[c].base_from_cam.unwrap();
+    let gt_world_from_cam =
+        |c: usize, t: u64| interpolate_pose(&info.ego_trajectory, t).unwrap() * base_from(c);
+    let t0 = info.cameras[reference].timestamps_ns[0];
+    let world_from_gt = base_from(reference) * gt_world_from_cam(reference, t0).inverse();
+    let transforms = output_transforms(&output);
+    let mut after_gap = 0;
+    for (camera, stream) in info.cameras.iter().enumerate() {
+        let child = format!("rig3r_{}", stream.name);
+        for &t in &stream.timestamps_ns {
+            let (_, estimate) = transforms
+                .get(&(child.clone(), t))
+                .unwrap_or_else(|| panic!("no pose for {child} at {t}"));
+            let expected = world_from_gt * gt_world_from_cam(camera, t);
+            let error = (estimate.translation.vector - expected.translation.vector).norm();
+            assert!(error < 0.05, "{child} at {t}: {error} m off");
+            after_gap += usize::from(t > t0 + 4_000_000_000);
+        }
+    }
+    assert!(after_gap >= 3 * 3, "{after_gap} frames after the gap");
+}
+
 #[test]
 fn ground_truth_raymaps_recover_the_5cam_trajectory() {
     ground_truth_run(RigPreset::Five, TrajectoryKind::Curve, 11);

@@ -170,6 +170,28 @@ pub struct Windower {
     emitted_end: usize,
     next_window: usize,
     warnings: Vec<String>,
+    /// A step between timesteps longer than this is a gap in the log, which
+    /// no window spans ([`gap_threshold_ns`]).
+    gap_ns: u64,
+    /// Stream position of the first timestep after the last gap.
+    segment_start: usize,
+    last_time_ns: Option<u64>,
+}
+
+/// The longest step between timesteps (s) that a window may span whatever
+/// the frame rate: the model was trained on steps of up to 0.8 s.
+pub const GAP_MIN_S: f64 = 1.0;
+/// ... and in frame periods of the reference camera, for slow logs.
+pub const GAP_PERIODS: f64 = 3.0;
+
+/// The step between timesteps beyond which the log has a gap: the longer of
+/// [`GAP_MIN_S`] and [`GAP_PERIODS`] of the reference camera's median frame
+/// period. Frames seconds apart share nothing a window could use, and the
+/// placement's road steps and speed hold assume the car moved a step's
+/// worth between them.
+pub fn gap_threshold_ns(reference: &CameraStream) -> u64 {
+    let period_ns = super::sync::median_period_ns(&reference.timestamps_ns).unwrap_or(0);
+    (GAP_MIN_S * 1e9).max(GAP_PERIODS * period_ns as f64) as u64
 }
 
 impl Windower {
@@ -215,6 +237,9 @@ impl Windower {
             emitted_end: 0,
             next_window: 0,
             warnings: Vec::new(),
+            gap_ns: gap_threshold_ns(&cameras[reference]),
+            segment_start: 0,
+            last_time_ns: None,
         })
     }
 
@@ -242,11 +267,30 @@ impl Windower {
     }
 
     /// Add the next timestep; returns the windows it completed.
+    /// After a gap ([`gap_threshold_ns`]) the timesteps before it are
+    /// finished as at the log's end and windows start afresh.
     pub fn push(&mut self, timestep: Timestep) -> Vec<RigWindow> {
+        let mut windows = Vec::new();
+        if let Some(last_ns) = self.last_time_ns {
+            let step_ns = timestep.time_ns.saturating_sub(last_ns);
+            if step_ns > self.gap_ns {
+                windows.extend(self.finish());
+                self.warnings.push(format!(
+                    "gap of {:.2} s in the log before timestep {} (longer than {:.2} s): no window spans it, and the trajectory is carried across it at the last velocity",
+                    step_ns as f64 * 1e-9,
+                    timestep.index,
+                    self.gap_ns as f64 * 1e-9
+                ));
+                self.buffer.clear();
+                self.buffer_start = self.pushed;
+                self.segment_start = self.pushed;
+                self.next_start = self.pushed;
+            }
+        }
+        self.last_time_ns = Some(timestep.time_ns);
         let prepared = self.prepare(timestep);
         self.buffer.push_back(prepared);
         self.pushed += 1;
-        let mut windows = Vec::new();
         while self.next_start + self.plan.timesteps <= self.pushed {
             let start = self.next_start;
             windows.extend(self.cut(start, start + self.plan.timesteps));
@@ -267,7 +311,10 @@ impl Windower {
         if self.pushed == 0 || self.emitted_end == self.pushed {
             return Vec::new();
         }
-        let start = self.pushed.saturating_sub(self.plan.timesteps);
+        let start = self
+            .pushed
+            .saturating_sub(self.plan.timesteps)
+            .max(self.segment_start);
         self.cut(start, self.pushed).into_iter().collect()
     }
 
@@ -649,6 +696,65 @@ mod tests {
         assert_eq!(starts, vec![0, 2]);
         // Memory: only a window's worth of timesteps is held.
         assert!(windower.buffer.len() <= 4);
+    }
+
+    #[test]
+    fn no_window_spans_a_gap_in_the_log() {
+        let cameras = rig_cameras();
+        let config = WindowConfig {
+            timesteps: Some(4),
+            stride: Some(2),
+            frame_budget: 12,
+        };
+        let mut windower =
+            Windower::new(&cameras, 0, &config, 64, 64, MetadataSelection::ALL).expect("windower");
+        // Timesteps 0-6 at 10 Hz, then 3 s without frames, then 7-12.
+        let after_gap = |mut timestep: Timestep| {
+            timestep.time_ns += 3_000 * MS;
+            for frame in timestep.frames.iter_mut().flatten() {
+                frame.timestamp_ns += 3_000 * MS;
+            }
+            timestep
+        };
+        let timesteps = (0..13)
+            .map(|i| timestep(i, 3, None))
+            .map(|t| if t.index >= 7 { after_gap(t) } else { t })
+            .collect();
+        let windows = run(&mut windower, timesteps);
+        let spans: Vec<Vec<usize>> = windows.iter().map(|w| w.timesteps.clone()).collect();
+        // Before the gap the last window reaches timestep 6, as at a log's
+        // end; after it windows start afresh at 7.
+        assert_eq!(
+            spans,
+            vec![
+                vec![0, 1, 2, 3],
+                vec![2, 3, 4, 5],
+                vec![3, 4, 5, 6],
+                vec![7, 8, 9, 10],
+                vec![9, 10, 11, 12],
+            ]
+        );
+        // Times restart with each window: the first after the gap at 0.
+        let first_after = &windows[3].frames[0];
+        assert_eq!(first_after.metadata.time_s, Some(0.0));
+        let warning = windower.warnings().join("; ");
+        assert!(
+            warning.contains("gap of 3.10 s") && warning.contains("timestep 7"),
+            "{warning}"
+        );
+        // A step of 0.5 s at 10 Hz is no gap.
+        assert_eq!(gap_threshold_ns(&cameras[0]), 1_000 * MS);
+        let ten_hz = CameraStream {
+            timestamps_ns: (0..10).map(|i| i * 100 * MS).collect(),
+            ..cameras[0].clone()
+        };
+        assert_eq!(gap_threshold_ns(&ten_hz), 1_000 * MS);
+        // At 0.5 Hz three periods: 6 s.
+        let slow = CameraStream {
+            timestamps_ns: (0..10).map(|i| i * 2_000 * MS).collect(),
+            ..cameras[0].clone()
+        };
+        assert_eq!(gap_threshold_ns(&slow), 6_000 * MS);
     }
 
     #[test]

@@ -7,9 +7,11 @@
 //! the per-frame rotation offsets, scale from the spread of the shared camera
 //! centres (or 1 when both are metric and the spread is too small to measure),
 //! translation from the centroids. Frames keep the pose of the first window
-//! that placed them.
+//! that placed them. A window that shares no frame (the first after a gap in
+//! the log, which no window spans) is carried on from the last placed frame
+//! of one of its cameras at that camera's last velocity.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -68,7 +70,15 @@ pub struct Stitcher {
     /// Scale of the previous window's similarity, used when a window cannot measure its own.
     last_scale: f64,
     world_metric: Option<bool>,
+    /// Per camera, its latest placed frames (time, pose), oldest first: the
+    /// velocity that carries the trajectory across a gap.
+    tracks: BTreeMap<usize, VecDeque<(u64, Isometry3<f64>)>>,
 }
+
+/// How far back (s) [`Stitcher`] keeps each camera's placed frames for the
+/// velocity across a gap: a chord over several steps, so that one step's
+/// length error moves it little.
+const TRACK_S: f64 = 2.0;
 
 impl Stitcher {
     pub fn new() -> Stitcher {
@@ -95,6 +105,8 @@ impl Stitcher {
             .collect();
         let (world_from_window, problem) = if first {
             (Sim3::identity(), None)
+        } else if shared.is_empty() {
+            self.carry_across_gap(window)
         } else {
             self.align(&shared, window.metric && world_metric)
         };
@@ -119,6 +131,15 @@ impl Stitcher {
             }
             let world_from_cam = world_from_window.transform_pose(&frame.ref_from_cam);
             self.recent.insert(key, world_from_cam);
+            let track = self.tracks.entry(frame.camera).or_default();
+            track.push_back((frame.timestamp_ns, world_from_cam));
+            while track.len() > 2
+                && track.front().is_some_and(|(first_ns, _)| {
+                    frame.timestamp_ns.saturating_sub(*first_ns) as f64 * 1e-9 > TRACK_S
+                })
+            {
+                track.pop_front();
+            }
             placed.push(PlacedFrame {
                 camera: frame.camera,
                 timestep: frame.timestep,
@@ -142,17 +163,60 @@ impl Stitcher {
         (placed, alignment)
     }
 
+    /// A window that shares no frame with earlier ones (after a gap in the
+    /// log): its earliest frame of a camera with a track is put where that
+    /// camera's last placed frame moves at its last velocity in the time
+    /// between, with its last orientation. Without any track, at the world
+    /// origin.
+    fn carry_across_gap(&self, window: &WindowPoses) -> (Sim3, Option<String>) {
+        let carried = window
+            .frames
+            .iter()
+            .filter_map(|frame| {
+                let track = self.tracks.get(&frame.camera)?;
+                let (first_ns, first) = track.front()?;
+                let (last_ns, last) = track.back()?;
+                let span_s = last_ns.checked_sub(*first_ns)? as f64 * 1e-9;
+                let ahead_s = (frame.timestamp_ns as f64 - *last_ns as f64) * 1e-9;
+                (span_s > 0.0 && ahead_s > 0.0).then(|| {
+                    let velocity = (last.translation.vector - first.translation.vector) / span_s;
+                    (frame, last, velocity, ahead_s)
+                })
+            })
+            .min_by_key(|(frame, ..)| frame.timestamp_ns);
+        let Some((frame, last, velocity, ahead_s)) = carried else {
+            return (
+                Sim3 {
+                    scale: self.last_scale,
+                    ..Sim3::identity()
+                },
+                Some("no frame shared with earlier windows, and no earlier motion to carry across: placed at the world origin".into()),
+            );
+        };
+        let world_centre = last.translation.vector + velocity * ahead_s;
+        let rotation = last.rotation * frame.ref_from_cam.rotation.inverse();
+        let scale = self.last_scale;
+        let translation = world_centre - scale * (rotation * frame.ref_from_cam.translation.vector);
+        (
+            Sim3 {
+                scale,
+                rotation,
+                translation,
+            },
+            Some(format!(
+                "no frame shared with earlier windows (a gap of {ahead_s:.2} s in the log): carried across it from camera {}'s last pose at its last velocity, {:.2} {}/s",
+                frame.camera,
+                velocity.norm(),
+                if self.world_metric == Some(true) { "m" } else { "units" }
+            )),
+        )
+    }
+
     fn align(
         &self,
         shared: &[(&WindowFramePose, Isometry3<f64>)],
         both_metric: bool,
     ) -> (Sim3, Option<String>) {
-        if shared.is_empty() {
-            return (
-                Sim3 { scale: self.last_scale, ..Sim3::identity() },
-                Some("no frame shared with earlier windows (a gap in the log?): placed at the world origin".into()),
-            );
-        }
         // world_from_window rotation from each shared frame: R_world_cam * R_window_cam^-1.
         let offsets: Vec<UnitQuaternion<f64>> = shared
             .iter()
@@ -294,6 +358,57 @@ mod tests {
                 .contains("no frame shared"),
             "{c:?}"
         );
+    }
+
+    #[test]
+    fn a_window_after_a_gap_is_carried_on_at_the_last_velocity() {
+        // Straight at 2 units per timestep, one window placed, then one after a
+        // gap of three timesteps in its own frame.
+        let straight = |timestep: usize, camera: usize| {
+            Isometry3::from_parts(
+                Translation3::new(2.0 * timestep as f64, 0.5 * camera as f64, 0.0),
+                UnitQuaternion::from_euler_angles(0.0, 0.0, 0.8 * camera as f64),
+            )
+        };
+        let window = |index: usize, timesteps: std::ops::Range<usize>| {
+            let world_from_ref = straight(timesteps.start, 0);
+            WindowPoses {
+                index,
+                frames: timesteps
+                    .flat_map(|t| (0..2).map(move |c| (t, c)))
+                    .map(|(timestep, camera)| WindowFramePose {
+                        camera,
+                        timestep,
+                        timestamp_ns: timestep as u64 * 1_000_000_000,
+                        ref_from_cam: world_from_ref.inverse() * straight(timestep, camera),
+                    })
+                    .collect(),
+                metric: true,
+            }
+        };
+        let mut stitcher = Stitcher::new();
+        stitcher.add(&window(0, 0..4), 3);
+        let (placed, after) = stitcher.add(&window(1, 7..10), 9);
+        let problem = after.problem.unwrap_or_default();
+        assert!(problem.contains("carried across"), "{problem}");
+        assert_eq!(after.shared_frames, 0);
+        for frame in &placed {
+            let expected = straight(frame.timestep, frame.camera);
+            let error =
+                (frame.world_from_cam.translation.vector - expected.translation.vector).norm();
+            assert!(
+                error < 1e-9,
+                "timestep {} camera {}: {error}",
+                frame.timestep,
+                frame.camera
+            );
+            assert!(frame.world_from_cam.rotation.angle_to(&expected.rotation) < 1e-9);
+        }
+        // With nothing placed before, nothing to carry: at the origin, and said so.
+        let mut fresh = Stitcher::new();
+        fresh.windows = 1;
+        let (_, lone) = fresh.add(&window(0, 7..10), 9);
+        assert!(lone.problem.unwrap_or_default().contains("origin"));
     }
 
     #[test]
