@@ -8,7 +8,7 @@ use std::path::Path;
 
 use nalgebra::{Isometry3, Quaternion, Translation3, UnitQuaternion};
 use prost::Message as _;
-use rig3r::log::{interpolate_pose, LogReader};
+use rig3r::log::{interpolate_pose, LogInfo, LogReader};
 use rig3r::model::{ModelConfig, Rig3r};
 use rig3r::pipeline::{
     process, EgoLength, GroundTruthPredictor, ModelPredictor, ProcessOptions, RigidRig,
@@ -37,6 +37,19 @@ fn output_transforms(path: &Path) -> BTreeMap<(String, u64), (String, Isometry3<
         }
     }
     transforms
+}
+
+/// A synthetic log's true `world_from_cam` (camera, time) in the world
+/// `process` writes to a metric run: the base frame turned and moved onto the
+/// reference camera's mounting at the log's first reference frame.
+fn truth_in_output_world(info: &LogInfo) -> impl Fn(usize, u64) -> Isometry3<f64> + '_ {
+    let reference = reference_camera(&info.cameras);
+    let base_from = move |c: usize| info.cameras[c].base_from_cam.unwrap();
+    let gt_world_from_cam =
+        move |c: usize, t: u64| interpolate_pose(&info.ego_trajectory, t).unwrap() * base_from(c);
+    let t0 = info.cameras[reference].timestamps_ns[0];
+    let world_from_gt = base_from(reference) * gt_world_from_cam(reference, t0).inverse();
+    move |camera, t| world_from_gt * gt_world_from_cam(camera, t)
 }
 
 fn ground_truth_run(rig: RigPreset, trajectory: TrajectoryKind, seed: u64) {
@@ -78,10 +91,7 @@ fn ground_truth_run(rig: RigPreset, trajectory: TrajectoryKind, seed: u64) {
     // Expected: world = base frame at the first reference frame (metric), or its rotation only.
     let reference = reference_camera(&info.cameras);
     let base_from = |c: usize| info.cameras[c].base_from_cam.unwrap();
-    let gt_world_from_cam =
-        |c: usize, t: u64| interpolate_pose(&info.ego_trajectory, t).unwrap() * base_from(c);
-    let t0 = info.cameras[reference].timestamps_ns[0];
-    let world_from_gt = base_from(reference) * gt_world_from_cam(reference, t0).inverse();
+    let truth = truth_in_output_world(&info);
     let transforms = output_transforms(&output);
     let mut path_length = 0.0f64;
     let mut worst_position = 0.0f64;
@@ -96,7 +106,7 @@ fn ground_truth_run(rig: RigPreset, trajectory: TrajectoryKind, seed: u64) {
                 .get(&(child.clone(), t))
                 .unwrap_or_else(|| panic!("no pose for {child} at {t}"));
             assert_eq!(parent, "rig3r_world");
-            let mut expected = world_from_gt * gt_world_from_cam(camera, t);
+            let mut expected = truth(camera, t);
             if !multi {
                 // Up to scale: compare against the ground truth scaled like the first step.
                 expected.translation.vector -= base_from(reference).translation.vector;
@@ -213,12 +223,8 @@ fn a_gap_in_the_log_is_not_spanned_and_the_trajectory_carries_across_it() {
     assert!(carried[0].contains("carried across it"), "{carried:?}");
 
     // Every frame, after the gap too, where the truth puts it.
-    let reference = reference_camera(&info.cameras);
-    let base_from = |c: usize| info.cameras[c].base_from_cam.unwrap();
-    let gt_world_from_cam =
-        |c: usize, t: u64| interpolate_pose(&info.ego_trajectory, t).unwrap() * base_from(c);
-    let t0 = info.cameras[reference].timestamps_ns[0];
-    let world_from_gt = base_from(reference) * gt_world_from_cam(reference, t0).inverse();
+    let truth = truth_in_output_world(&info);
+    let t0 = info.cameras[reference_camera(&info.cameras)].timestamps_ns[0];
     let transforms = output_transforms(&output);
     let mut after_gap = 0;
     for (camera, stream) in info.cameras.iter().enumerate() {
@@ -227,7 +233,7 @@ fn a_gap_in_the_log_is_not_spanned_and_the_trajectory_carries_across_it() {
             let (_, estimate) = transforms
                 .get(&(child.clone(), t))
                 .unwrap_or_else(|| panic!("no pose for {child} at {t}"));
-            let expected = world_from_gt * gt_world_from_cam(camera, t);
+            let expected = truth(camera, t);
             let error = (estimate.translation.vector - expected.translation.vector).norm();
             assert!(error < 0.05, "{child} at {t}: {error} m off");
             after_gap += usize::from(t > t0 + 4_000_000_000);

@@ -204,7 +204,7 @@ impl Stitcher {
                 translation,
             },
             Some(format!(
-                "no frame shared with earlier windows (a gap of {ahead_s:.2} s in the log): carried across it from camera {}'s last pose at its last velocity, {:.2} {}/s",
+                "no frame shared with earlier windows (a gap in the log): carried across it from camera {}'s last pose, {ahead_s:.2} s before, at its last velocity, {:.2} {}/s",
                 frame.camera,
                 velocity.norm(),
                 if self.world_metric == Some(true) { "m" } else { "units" }
