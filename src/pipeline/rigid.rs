@@ -733,7 +733,8 @@ fn speed_reference(
 }
 
 /// The window's own [`median_speed`], the reference of
-/// [`with_speed_continued`] where no window came before; None with fewer
+/// [`with_speed_continued`] where no window before is near
+/// ([`speed_reference`]); None with fewer
 /// than [`OWN_SPEED_MIN_STEPS`] moving steps. A window's road search can set
 /// one step a few times too long, and the first window has nothing else to
 /// hold it to (held-out log 113: its first step 3.5 times the others).
@@ -1437,7 +1438,6 @@ mod tests {
         assert_poses_near(&frames, &truth, 1e-6, 1e-9);
     }
 
-    /// Four timesteps 0.5 s apart driving along +x at 10 m/s without turning.
     /// `place_from_rig` with no images, road or speed: how many frames it placed.
     fn placed_without_images(
         frames: &mut [DecodedFrame],
@@ -1450,6 +1450,7 @@ mod tests {
         .frames
     }
 
+    /// Four timesteps 0.5 s apart driving along +x at 10 m/s without turning.
     fn straight_at_10_m_s() -> Vec<RigTimestep> {
         (0..4)
             .map(|k| RigTimestep {

@@ -175,7 +175,6 @@ pub struct Windower {
     gap_ns: u64,
     /// Stream position of the first timestep after the last gap.
     segment_start: usize,
-    last_time_ns: Option<u64>,
 }
 
 /// The longest step between timesteps (s) that a window may span whatever
@@ -239,7 +238,6 @@ impl Windower {
             warnings: Vec::new(),
             gap_ns: gap_threshold_ns(&cameras[reference]),
             segment_start: 0,
-            last_time_ns: None,
         })
     }
 
@@ -271,7 +269,8 @@ impl Windower {
     /// finished as at the log's end and windows start afresh.
     pub fn push(&mut self, timestep: Timestep) -> Vec<RigWindow> {
         let mut windows = Vec::new();
-        if let Some(last_ns) = self.last_time_ns {
+        // The buffer always holds the last timestep pushed.
+        if let Some(last_ns) = self.buffer.back().map(|t| t.time_ns) {
             let step_ns = timestep.time_ns.saturating_sub(last_ns);
             if step_ns > self.gap_ns {
                 windows.extend(self.finish());
@@ -287,7 +286,6 @@ impl Windower {
                 self.next_start = self.pushed;
             }
         }
-        self.last_time_ns = Some(timestep.time_ns);
         let prepared = self.prepare(timestep);
         self.buffer.push_back(prepared);
         self.pushed += 1;
@@ -536,6 +534,23 @@ mod tests {
         }
     }
 
+    /// A windower over [`rig_cameras`] with windows of `timesteps` at
+    /// `stride`, and a frame budget they fill exactly.
+    fn rig_windower(
+        reference: usize,
+        timesteps: usize,
+        stride: usize,
+        selection: MetadataSelection,
+    ) -> Windower {
+        let cameras = rig_cameras();
+        let config = WindowConfig {
+            timesteps: Some(timesteps),
+            stride: Some(stride),
+            frame_budget: timesteps * cameras.len(),
+        };
+        Windower::new(&cameras, reference, &config, 64, 64, selection).expect("windower")
+    }
+
     fn run(windower: &mut Windower, timesteps: Vec<Timestep>) -> Vec<RigWindow> {
         let mut windows = Vec::new();
         for timestep in timesteps {
@@ -603,14 +618,7 @@ mod tests {
 
     #[test]
     fn windows_overlap_start_with_reference_and_reach_the_end() {
-        let cameras = rig_cameras();
-        let config = WindowConfig {
-            timesteps: Some(4),
-            stride: Some(3),
-            frame_budget: 12,
-        };
-        let mut windower =
-            Windower::new(&cameras, 1, &config, 64, 64, MetadataSelection::ALL).expect("windower");
+        let mut windower = rig_windower(1, 4, 3, MetadataSelection::ALL);
         let windows = run(
             &mut windower,
             (0..12)
@@ -623,7 +631,7 @@ mod tests {
         for (i, window) in windows.iter().enumerate() {
             assert_eq!(window.index, i);
             assert_eq!(window.timesteps.len(), 4);
-            assert!(window.frames.len() <= config.frame_budget);
+            assert!(window.frames.len() <= windower.plan().frame_budget);
             let first = &window.frames[0];
             assert_eq!((first.camera, first.timestep), (1, window.first_timestep));
             assert_eq!(first.metadata.time_s, Some(0.001)); // camera 1 fires 1 ms late
@@ -666,14 +674,7 @@ mod tests {
 
     #[test]
     fn short_logs_and_exact_fits() {
-        let cameras = rig_cameras();
-        let config = WindowConfig {
-            timesteps: Some(4),
-            stride: Some(2),
-            frame_budget: 12,
-        };
-        let mut windower =
-            Windower::new(&cameras, 0, &config, 64, 64, MetadataSelection::NONE).expect("windower");
+        let mut windower = rig_windower(0, 4, 2, MetadataSelection::NONE);
         let windows = run(
             &mut windower,
             (0..2).map(|i| timestep(i, 3, None)).collect(),
@@ -686,8 +687,7 @@ mod tests {
         assert_eq!(frame.metadata.rig_raymap, None);
 
         // 6 timesteps, T 4, stride 2: windows 0..4 and 2..6, nothing extra.
-        let mut windower =
-            Windower::new(&cameras, 0, &config, 64, 64, MetadataSelection::NONE).expect("windower");
+        let mut windower = rig_windower(0, 4, 2, MetadataSelection::NONE);
         let windows = run(
             &mut windower,
             (0..6).map(|i| timestep(i, 3, None)).collect(),
@@ -701,13 +701,7 @@ mod tests {
     #[test]
     fn no_window_spans_a_gap_in_the_log() {
         let cameras = rig_cameras();
-        let config = WindowConfig {
-            timesteps: Some(4),
-            stride: Some(2),
-            frame_budget: 12,
-        };
-        let mut windower =
-            Windower::new(&cameras, 0, &config, 64, 64, MetadataSelection::ALL).expect("windower");
+        let mut windower = rig_windower(0, 4, 2, MetadataSelection::ALL);
         // Timesteps 0-6 at 10 Hz, then 3 s without frames, then 7-12.
         let after_gap = |mut timestep: Timestep| {
             timestep.time_ns += 3_000 * MS;
@@ -760,13 +754,7 @@ mod tests {
     #[test]
     fn window_frames_carry_geometry() {
         let cameras = rig_cameras();
-        let config = WindowConfig {
-            timesteps: Some(2),
-            stride: Some(1),
-            frame_budget: 24,
-        };
-        let mut windower =
-            Windower::new(&cameras, 0, &config, 64, 64, MetadataSelection::ALL).expect("windower");
+        let mut windower = rig_windower(0, 2, 1, MetadataSelection::ALL);
         let windows = run(
             &mut windower,
             (0..2).map(|i| timestep(i, 3, None)).collect(),
